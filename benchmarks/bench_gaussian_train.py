@@ -84,6 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-gaussians", type=int, default=40_000, help="densification cap (CPU budget)")
     ap.add_argument("--frames", type=int, default=40, help="redkitchen: frames in the subset")
     ap.add_argument("--frame-step", type=int, default=6, help="redkitchen: frame-number step (files step by 2)")
+    ap.add_argument("--mapping", type=int, default=48, help="synthetic: mapping (training) views, as the demo")
     ap.add_argument("--holdout", type=int, default=8, help="redkitchen: every n-th subset frame is held out")
     ap.add_argument("--workdir", default=None, help="where the synthetic capture is rendered (cached)")
     a = ap.parse_args(argv)
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
           f"opacity_reset_every={cfg.opacity_reset_every} max_gaussians={cfg.max_gaussians} exposure={cfg.exposure}", flush=True)
     if a.scene in ("synthetic", "both"):
         work = Path(a.workdir or tempfile.mkdtemp(prefix="poi_bench_3dgs_"))
-        cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, 24, 8)
+        cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8)
         run("synthetic", cap, cap.views_of_kind("mapping"), cap.views_of_kind("query"), cfg)
     if a.scene in ("redkitchen", "both"):
         frames = [a.frame_step * i for i in range(a.frames)]

@@ -42,6 +42,13 @@ class ExposureModel(nn.Module):
     """Histogram (bins,) -> MLP -> 3x4 affine colour transform, ``I + 0.01 * mlp(h)``.
 
     The last layer starts at zero, so an untrained model is the identity transform.
+
+    Centred on the training images: the MLP's mean output over them is subtracted (``centre``),
+    so their mean transform is exactly the identity and the Gaussians' own colours carry the
+    capture's average exposure. Without it colours and transforms can trade any common shift, and
+    plain renders (novel views, the .ply in other tools) came out colour-shifted: 17.8 dB plain
+    vs 24.2 dB matched on the demo room's held-out views. During training the centre follows the
+    MLP (:meth:`set_reference`); :meth:`freeze_centre` stores it for rendering.
     """
 
     def __init__(self, bins: int = HISTOGRAM_BINS, hidden: int = 64):
@@ -55,11 +62,31 @@ class ExposureModel(nn.Module):
         )
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
+        self.register_buffer("centre", torch.zeros(12))
+        self._reference = None
+
+    def set_reference(self, histograms) -> None:
+        """Centre on these (training) histograms, recomputed from the MLP at every call."""
+        self._reference = torch.stack([torch.as_tensor(h, dtype=torch.float32) for h in histograms])
+
+    def freeze_centre(self) -> None:
+        """Store the current centre (mean MLP output over the reference histograms) and stop
+        following the MLP; the saved file renders with it."""
+        if self._reference is not None:
+            with torch.no_grad():
+                self.centre.copy_(self.mlp(self._reference).mean(0))
+            self._reference = None
+
+    def _centre(self, dtype, device):
+        if self._reference is None:
+            return self.centre.to(dtype=dtype, device=device)
+        return self.mlp(self._reference.to(dtype=dtype, device=device)).mean(0)
 
     def affine(self, histogram: torch.Tensor) -> torch.Tensor:
         """The (3, 4) transform ``[A | b]`` for one histogram."""
         identity = torch.eye(3, 4, dtype=histogram.dtype, device=histogram.device)
-        return identity + AFFINE_SCALE * self.mlp(histogram).reshape(3, 4)
+        raw = self.mlp(histogram) - self._centre(histogram.dtype, histogram.device)
+        return identity + AFFINE_SCALE * raw.reshape(3, 4)
 
     def forward(self, rgb: torch.Tensor, histogram: torch.Tensor) -> torch.Tensor:
         """Apply the transform for ``histogram`` to an (H, W, 3) image."""
@@ -102,5 +129,7 @@ def load_exposure_model(path) -> ExposureModel:
     if not isinstance(data, dict) or data.get("format") != "poi-exposure-1":
         raise InputError(path, "not a PoI exposure model (missing format tag 'poi-exposure-1')")
     model = ExposureModel(**data["config"])
-    model.load_state_dict(data["state_dict"])
+    state = dict(data["state_dict"])
+    state.setdefault("centre", torch.zeros(12))  # files written before centring
+    model.load_state_dict(state)
     return model

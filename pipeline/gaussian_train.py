@@ -657,12 +657,16 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     if config.exposure:
         exposure = ExposureModel(hidden=config.exposure_hidden)
         exposure_opt = torch.optim.Adam(exposure.parameters(), lr=config.lr_exposure)
+    if exposure is not None:
+        exposure.set_reference(hists)  # training images' mean transform = identity (exposure.py)
     start, elapsed = 0, 0.0
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         stats = DensifyStats(**{k: v.clone() for k, v in ckpt["stats"].items()})
         if exposure is not None and ckpt["exposure"] is not None:
-            exposure.load_state_dict(ckpt["exposure"])
+            state = dict(ckpt["exposure"])
+            state.setdefault("centre", torch.zeros(12))
+            exposure.load_state_dict(state)
             exposure_opt.load_state_dict(ckpt["exposure_optimizer"])
         start, elapsed = int(ckpt["iteration"]), float(ckpt["elapsed"])
     _call(log, f"3DGS: {len(views)} views at {cams[0].width}x{cams[0].height}, init from {init_source}, "
@@ -762,6 +766,7 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     seconds = elapsed + time.perf_counter() - t0
     model = model_from_params({n: p.detach() for n, p in params.items()}, config.sh_degree)
     if exposure is not None:
+        exposure.freeze_centre()
         exposure.eval()
     stats_out = {"status": status, "iteration": iteration, "iterations": config.iterations,
                  "seconds": seconds, "gaussians": model.num_gaussians, "init": init_source,

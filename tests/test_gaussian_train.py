@@ -127,14 +127,42 @@ def test_exposure_model_file_round_trip_and_bad_file(tmp_path):
     model = ExposureModel(hidden=16)
     for p in model.parameters():
         torch.nn.init.normal_(p)
+    model.centre.normal_()
     path = save_exposure_model(model, tmp_path / "sub" / "exposure.pt")
     back = load_exposure_model(path)
     h = luminance_histogram(np.random.default_rng(0).uniform(0, 1, (8, 8, 3)))
-    assert torch.equal(back.affine(h), model.affine(h))
+    assert torch.equal(back.affine(h), model.affine(h)) and torch.equal(back.centre, model.centre)
+    rgb = torch.rand(4, 4, 3)
+    assert torch.equal(back(rgb, h), model(rgb, h))
     assert [p.name for p in (tmp_path / "sub").iterdir()] == ["exposure.pt"]  # no temp files left
     (tmp_path / "junk.pt").write_bytes(b"junk")
     with pytest.raises(InputError, match="junk.pt: not a readable exposure model"):
         load_exposure_model(tmp_path / "junk.pt")
+
+
+def test_exposure_transforms_are_centred_on_the_training_images():
+    """The training images' mean transform is the identity at every step (colours carry the
+    capture's average exposure, so plain renders are not colour-shifted), and freezing the centre
+    for rendering changes no transform."""
+    torch.manual_seed(2)
+    rng = np.random.default_rng(2)
+    hists = [luminance_histogram(rng.uniform(0, g, (12, 12, 3))) for g in (0.4, 0.7, 1.0, 1.0)]
+    model = ExposureModel(hidden=16)
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    uncentred = torch.stack([model.affine(h) for h in hists]).mean(0)
+    assert float((uncentred - torch.eye(3, 4)).abs().max()) > 1e-3  # random weights: not centred
+    model.set_reference(hists)
+    affines = torch.stack([model.affine(h) for h in hists])
+    assert torch.allclose(affines.mean(0), torch.eye(3, 4), atol=1e-6)
+    assert float((affines[0] - affines[2]).abs().max()) > 1e-3  # the images still differ
+    affines.sum().backward()  # the centre follows the MLP (gradients flow through it)
+    assert model.mlp[0].weight.grad is not None
+    other = luminance_histogram(rng.uniform(0, 0.5, (12, 12, 3)))
+    before = [model.affine(h).detach() for h in hists + [other]]
+    model.freeze_centre()
+    for h, a in zip(hists + [other], before):
+        assert torch.allclose(model.affine(h), a, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- densification
