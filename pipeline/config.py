@@ -44,6 +44,10 @@ DEFAULTS: dict = {
     },
     "novel": {
         "strategy": "neighbourhood",  # or "fisher"
+        # poses to sample around: "mapping"; "query" (the paper's dense protocol, which starts from
+        # the evaluation poses: for benchmarks only, it uses the test poses); or a views.json /
+        # COLMAP model folder of user poses (a planned route)
+        "anchors": "mapping",
         "count": 24,
         "max_translation": 0.15,
         "max_rotation_deg": 10.0,

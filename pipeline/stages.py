@@ -337,6 +337,29 @@ def _sampling_settings(cfg: dict):
                             min_coverage=float(n["min_opacity"]))
 
 
+def novel_anchors(capture: Capture, cfg: dict) -> list[View]:
+    """The poses novel views are sampled around (``novel.anchors``, see config.py)."""
+    which = str(cfg["novel"].get("anchors", "mapping") or "mapping")
+    if which in ("mapping", "query"):
+        views = capture.views_of_kind(which)
+        if not views:
+            raise InputError(capture.source or "capture", f"novel.anchors = {which!r} but the capture has no {which} views")
+        return views
+    path = Path(which).expanduser()
+    if path.is_file():
+        views = read_capture_json(path).views
+    elif path.is_dir():
+        from .colmap_io import read_model
+
+        views = read_model(path)[0].views
+    else:
+        raise InputError(path, "novel.anchors: no such views.json or COLMAP model folder "
+                               "(or use 'mapping' / 'query')")
+    if not views:
+        raise InputError(path, "novel.anchors: the file holds no camera poses")
+    return views
+
+
 def _sample_job(ws: Workspace, cfg: dict, reporter) -> dict:
     from .gaussians import read_ply
     from .novel_views import sample_novel_views
@@ -344,7 +367,8 @@ def _sample_job(ws: Workspace, cfg: dict, reporter) -> dict:
     capture = load_capture(ws)
     model = read_ply(ws.gaussians_ply) if ws.gaussians_ply.is_file() else None
     reporter.progress(0, 1)
-    views = sample_novel_views(capture, _sampling_settings(cfg), model=model, progress=False)
+    views = sample_novel_views(capture, _sampling_settings(cfg), anchors=novel_anchors(capture, cfg), model=model,
+                               progress=False)
     novel = Capture(views=views, source=str(ws.novel_dir / "views.json"))
     write_capture_json(ws.novel_dir / "views.json", novel)
     try:

@@ -46,3 +46,29 @@ def test_sparse_setting_keeps_ten_evenly_spread_mapping_frames_and_every_query(t
     gaps = np.diff(idx)
     assert gaps.max() - gaps.min() <= 1  # evenly spread over the sequence
     assert len(sparse["points"]) > 1000  # start points from the ten frames' depth
+
+
+def test_novel_anchors_mapping_query_or_a_user_pose_file(tmp_path, redkitchen):
+    """``novel.anchors``: the poses novel views are sampled around (the paper's dense protocol
+    samples around the evaluation poses: "query")."""
+    import pytest
+
+    from pipeline.capture import Capture, read_capture_json, write_capture_json
+    from pipeline.errors import InputError
+    from pipeline.stages import novel_anchors
+
+    ws, _ = _capture(tmp_path, redkitchen, query_every=8)
+    capture = read_capture_json(ws.capture_dir / "capture.json")
+    cfg = build_config()
+    names = lambda views: [v.name for v in views]  # noqa: E731
+    assert names(novel_anchors(capture, cfg)) == names(capture.views_of_kind("mapping"))
+    cfg["novel"]["anchors"] = "query"
+    assert names(novel_anchors(capture, cfg)) == names(capture.views_of_kind("query"))
+    route = capture.views_of_kind("mapping")[:3]
+    write_capture_json(tmp_path / "route.json", Capture(views=route))
+    cfg["novel"]["anchors"] = str(tmp_path / "route.json")
+    got = novel_anchors(capture, cfg)
+    assert names(got) == names(route) and np.allclose(got[1].R, route[1].R)
+    cfg["novel"]["anchors"] = str(tmp_path / "missing.json")
+    with pytest.raises(InputError, match="missing.json.*no such views.json"):
+        novel_anchors(capture, cfg)
