@@ -55,11 +55,11 @@ def redkitchen_capture(frames, n_points: int, seed: int = 0) -> Capture:
     return cap
 
 
-def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfig) -> dict:
+def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfig, depths=None) -> dict:
     from pipeline.datasets import load_rgb
 
     t0 = time.perf_counter()
-    model, exposure, stats = gt.train_gaussians(capture, cfg, views=train_views)
+    model, exposure, stats = gt.train_gaussians(capture, cfg, views=train_views, depths=depths)
     seconds = time.perf_counter() - t0
     test_images = [load_rgb(capture.image_path(v)) for v in test_views]
     ev = gt.evaluate_views(model, exposure, test_views, test_images, cfg)
@@ -68,7 +68,7 @@ def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfi
                                  [load_rgb(capture.image_path(v)) for v in train_subset], cfg)
     row = {"scene": name, "train_views": len(train_views), "test_views": len(test_views),
            "resolution": stats["resolution"], "iterations": cfg.iterations, "init": stats["init"],
-           "gaussians": stats["gaussians"], "seconds": round(seconds, 1),
+           "gaussians": stats["gaussians"], "lambda_depth": cfg.lambda_depth, "seconds": round(seconds, 1),
            "psnr_test": round(ev["psnr"], 2), "psnr_test_exposure": round(ev["psnr_exposure"], 2),
            "psnr_train": round(ev_train["psnr"], 2)}
     print(json.dumps(row), flush=True)
@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", choices=("synthetic", "redkitchen", "both"), default="both")
     ap.add_argument("--iterations", type=int, default=2000)
     ap.add_argument("--max-side", type=int, default=160, help="longest training image side (px)")
+    ap.add_argument("--depth-weight", type=float, default=0.0,
+                    help="synthetic: depth loss weight with the exact rendered depth (0: off)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-gaussians", type=int, default=40_000, help="densification cap (CPU budget)")
     ap.add_argument("--frames", type=int, default=40, help="redkitchen: frames in the subset")
@@ -89,14 +91,18 @@ def main(argv=None) -> int:
     ap.add_argument("--workdir", default=None, help="where the synthetic capture is rendered (cached)")
     a = ap.parse_args(argv)
     cfg = gt.TrainConfig.for_iterations(a.iterations, max_side=a.max_side, num_threads=a.threads,
-                                        max_gaussians=a.max_gaussians)
+                                        max_gaussians=a.max_gaussians, lambda_depth=a.depth_weight)
     print(f"# settings: iterations={a.iterations} max_side={a.max_side} threads={a.threads} "
           f"lambda_dssim={cfg.lambda_dssim} densify_every={cfg.densify_every} until={cfg.densify_until} "
           f"opacity_reset_every={cfg.opacity_reset_every} max_gaussians={cfg.max_gaussians} exposure={cfg.exposure}", flush=True)
     if a.scene in ("synthetic", "both"):
         work = Path(a.workdir or tempfile.mkdtemp(prefix="poi_bench_3dgs_"))
         cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8)
-        run("synthetic", cap, cap.views_of_kind("mapping"), cap.views_of_kind("query"), cfg)
+        from pipeline.synthetic_scene import load_depth
+
+        mapping = cap.views_of_kind("mapping")
+        depths = {v.name: load_depth(cap, v) for v in mapping} if a.depth_weight > 0 else None
+        run("synthetic", cap, mapping, cap.views_of_kind("query"), cfg, depths)
     if a.scene in ("redkitchen", "both"):
         frames = [a.frame_step * i for i in range(a.frames)]
         cap = redkitchen_capture(frames, n_points=20_000)

@@ -35,6 +35,8 @@ DEFAULTS: dict = {
     "capture": {"align_up": "none", "background_images": False},
     "gaussians": {
         "ply": "",  # an existing .ply to import instead of training
+        # optional "depth_weight": depth loss weight where the capture has depth registered to its
+        # images (the demo room); 0 / absent: off (docs/gaussian_train.md)
         "iterations": 1500,
         "image_width": 160,
         "sh_degree": 1,

@@ -71,6 +71,12 @@ class TrainConfig:
     init_opacity: float = 0.1
     # Initialisation when the capture has no sparse points.
     random_init_points: int = 20_000
+    # Depth supervision (when the trainer is given depth maps registered to the images): relative
+    # L1 error of the rendered expected depth where the render covers the pixel, weighted from
+    # lambda_depth down to lambda_depth * lambda_depth_final_ratio (exponential, as INRIA's depth
+    # regularisation); 0 turns it off.
+    lambda_depth: float = 0.0
+    lambda_depth_final_ratio: float = 0.01
     # Exposure compensation.
     exposure: bool = True
     exposure_hidden: int = 64
@@ -162,6 +168,23 @@ def photometric_loss(render: torch.Tensor, target: torch.Tensor, lambda_dssim: f
     """3DGS loss ``(1 - lambda) L1 + lambda (1 - SSIM)`` on (H, W, 3) images."""
     l1 = (render - target).abs().mean()
     return (1.0 - lambda_dssim) * l1 + lambda_dssim * (1.0 - ssim(render, target))
+
+
+def depth_loss(depth: torch.Tensor, alpha: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean relative depth error ``|D - D*| / D*`` over pixels with a valid target (> 0) that the
+    render covers (alpha > 0.5); 0 when there are none."""
+    ok = (target > 0) & (alpha.detach() > 0.5)
+    if not bool(ok.any()):
+        return depth.sum() * 0.0
+    return ((depth[ok] - target[ok]).abs() / target[ok]).mean()
+
+
+def depth_weight(config: "TrainConfig", iteration: int) -> float:
+    """``lambda_depth`` decayed exponentially to ``lambda_depth * lambda_depth_final_ratio``."""
+    if config.lambda_depth <= 0:
+        return 0.0
+    t = min(max(iteration / max(1, config.iterations), 0.0), 1.0)
+    return float(config.lambda_depth * config.lambda_depth_final_ratio ** t)
 
 
 def psnr(render, target) -> float:
@@ -593,7 +616,7 @@ def _call(fn, *args, **kwargs):
 
 def train_gaussians(capture, config: TrainConfig | None = None, images=None, progress=None, *,
                     views=None, should_stop=None, log=None, checkpoint_path=None,
-                    initial: GaussianModel | None = None):
+                    initial: GaussianModel | None = None, depths=None):
     """Train a 3DGS model (and its exposure model) on posed images.
 
     ``capture``: a :class:`~pipeline.capture.Capture` (its mapping views and sparse points), or a
@@ -603,6 +626,8 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     ``should_stop() -> bool`` (checked every iteration; the run then saves a checkpoint and
     returns with ``stats["status"] == "cancelled"``), ``log(msg)``. ``checkpoint_path``: where
     checkpoints go; an existing one there is resumed.
+    ``depths``: dict name -> (H, W) metric depth (camera z, 0 = unknown) registered to the images,
+    for the depth loss (``config.lambda_depth``); views without one get none.
 
     Returns ``(model, exposure_model or None, stats)``.
     """
@@ -633,6 +658,20 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
             img = _as_float_image(raw, (w, h), v.name)
         targets.append(torch.from_numpy(img))
     hists = [luminance_histogram(img) for img in targets]
+    depth_targets = [None] * len(views)
+    if depths is not None and config.lambda_depth > 0:
+        import cv2
+
+        for i, v in enumerate(views):
+            d = depths.get(v.name) if isinstance(depths, dict) else depths[i]
+            if d is None:
+                continue
+            d = np.nan_to_num(np.asarray(d, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            if d.ndim != 2:
+                raise InputError(v.name, f"depth map must be (H, W), got shape {d.shape}")
+            if (d.shape[1], d.shape[0]) != (cams[i].width, cams[i].height):
+                d = cv2.resize(d, (cams[i].width, cams[i].height), interpolation=cv2.INTER_NEAREST)
+            depth_targets[i] = torch.from_numpy(np.ascontiguousarray(d))
     extent = scene_extent(views)
 
     ckpt = None
@@ -709,6 +748,8 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
         if exposure is not None:
             rgb = exposure(rgb, hists[k])
         loss = photometric_loss(rgb, targets[k], config.lambda_dssim)
+        if depth_targets[k] is not None:
+            loss = loss + depth_weight(config, iteration) * depth_loss(out["depth"], out["alpha"], depth_targets[k])
         loss.backward()
 
         with torch.no_grad():

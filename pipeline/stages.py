@@ -297,15 +297,23 @@ def _gaussians_job(ws: Workspace, cfg: dict, reporter) -> dict:
                                     max_side=int(g["image_width"]), num_threads=2,
                                     checkpoint_every=max(100, it // 10), max_gaussians=int(g["max_gaussians"]),
                                     densify_every=max(50, round(100 * it / 30_000)),
-                                    densify_from=max(50, round(500 * it / 30_000)))
+                                    densify_from=max(50, round(500 * it / 30_000)),
+                                    lambda_depth=float(g.get("depth_weight", 0.0)))
     # The checkpoint is keyed by the settings and the training views: a run with other settings
     # starts afresh instead of resuming someone else's model.
     key = fingerprint(g, sorted(v.name for v in capture.views_of_kind("mapping")))[:16]
     for old in ws.gaussians_dir.glob("checkpoint*.pt"):
         if old.name != f"checkpoint-{key}.pt":
             old.unlink()
+    depths = registered_depths(capture, capture.views_of_kind("mapping")) if tc.lambda_depth > 0 else None
+    if tc.lambda_depth > 0:
+        reporter.log(f"depth supervision: {len(depths)} of {len(capture.views_of_kind('mapping'))} mapping views "
+                     "have registered depth maps" if depths else
+                     "gaussians.depth_weight is set but the capture has no registered depth maps (only the demo "
+                     "room's exact depth qualifies; 7-Scenes depth is not registered to colour): trained without")
     model, exposure, stats = train_gaussians(capture, tc, progress=reporter.progress, should_stop=reporter.should_stop,
-                                             log=reporter.log, checkpoint_path=ws.gaussians_dir / f"checkpoint-{key}.pt")
+                                             log=reporter.log, checkpoint_path=ws.gaussians_dir / f"checkpoint-{key}.pt",
+                                             depths=depths or None)
     if stats.get("status") == "cancelled":
         return {"status": "cancelled"}
     write_ply(ws.gaussians_ply, model)
@@ -319,6 +327,21 @@ def _gaussians_job(ws: Workspace, cfg: dict, reporter) -> dict:
         images = [load_image(capture.image_path(v)) for v in queries]
         result["heldout"] = evaluate_views(model, None, queries, images, tc)
     return result
+
+
+def registered_depths(capture: Capture, views) -> dict:
+    """Depth maps registered to the images, by view name: the demo room's exact depth
+    (``<image dir>/depth/<view>.npy``, metric camera z). Other captures have none."""
+    folder = Path(capture.image_dir or ".") / "depth"
+    out = {}
+    for v in views:
+        path = folder / f"{v.name}.npy"
+        if path.is_file():
+            try:
+                out[v.name] = np.load(path)
+            except (OSError, ValueError) as exc:
+                raise InputError(path, f"not a readable depth map ({exc})") from None
+    return out
 
 
 def stage_gaussians(ws: Workspace, cfg: dict) -> dict:

@@ -54,6 +54,20 @@ def test_photometric_loss_is_l1_plus_weighted_dssim():
 
 # ----------------------------------------------------------------------------- schedule and images
 
+def test_depth_loss_is_the_relative_error_where_target_and_render_exist():
+    depth = torch.tensor([[2.0, 3.0], [1.0, 5.0]], requires_grad=True)
+    alpha = torch.tensor([[1.0, 0.9], [0.2, 1.0]])
+    target = torch.tensor([[2.5, 3.0], [4.0, 0.0]])  # (1, 0): barely covered; (1, 1): unknown depth
+    loss = gt.depth_loss(depth, alpha, target)
+    assert float(loss) == pytest.approx((0.5 / 2.5 + 0.0) / 2)
+    loss.backward()
+    assert depth.grad[1, 0] == 0 and depth.grad[1, 1] == 0 and depth.grad[0, 0] < 0
+    assert float(gt.depth_loss(depth, alpha, torch.zeros(2, 2))) == 0.0
+    cfg = gt.TrainConfig(iterations=100, lambda_depth=0.5)
+    assert gt.depth_weight(cfg, 0) == pytest.approx(0.5) and gt.depth_weight(cfg, 100) == pytest.approx(0.005)
+    assert gt.depth_weight(gt.TrainConfig(iterations=100), 50) == 0.0
+
+
 def test_schedule_compresses_inria_fractions_and_lr_decays_to_final():
     cfg = gt.TrainConfig.for_iterations(3000)
     assert (cfg.densify_from, cfg.densify_until, cfg.densify_every, cfg.opacity_reset_every,
@@ -386,3 +400,36 @@ def test_run_job_cancel_saves_checkpoint_and_resume_matches_an_uninterrupted_run
     with pytest.raises(InputError, match="c.pt: not a readable checkpoint"):
         (tmp_path / "c.pt").write_bytes(b"x")
         gt.load_checkpoint(tmp_path / "c.pt")
+
+
+def test_depth_supervision_improves_heldout_depth(tiny_room, tmp_path):
+    """With the demo room's exact depth maps as targets, held-out rendered depth is closer to the
+    truth than without (same run otherwise); ``registered_depths`` finds the maps and names a bad
+    file."""
+    from pipeline.errors import InputError
+    from pipeline.stages import registered_depths
+    from pipeline.synthetic_scene import load_depth
+
+    mapping, queries = tiny_room.views_of_kind("mapping"), tiny_room.views_of_kind("query")
+    depths = registered_depths(tiny_room, mapping)
+    assert sorted(depths) == sorted(v.name for v in mapping)
+    errors = {}
+    for weight in (0.0, 1.0):
+        cfg = gt.TrainConfig.for_iterations(150, max_gaussians=6000, num_threads=2, lambda_depth=weight)
+        model, _, _ = gt.train_gaussians(tiny_room, cfg, depths=depths, progress=lambda *a, **k: None)
+        rel = []
+        for q in queries:
+            w, h = gt.training_size(q.camera, cfg)
+            out = gt.render_with_exposure(model, None, q.camera.scaled(w, h), q.R, q.t)
+            truth = cv2.resize(load_depth(tiny_room, q).astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            ok = (truth > 0) & (out["alpha"].numpy() > 0.5)
+            rel.append(np.abs(out["depth"].numpy()[ok] - truth[ok]) / truth[ok])
+        errors[weight] = float(np.median(np.concatenate(rel)))
+    print(f"held-out median relative depth error: {errors[0.0]:.4f} without, {errors[1.0]:.4f} with depth loss")
+    assert errors[1.0] < 0.9 * errors[0.0]  # measured 0.049 vs 0.060
+    bad = tmp_path / "cap"
+    (bad / "depth").mkdir(parents=True)
+    (bad / "depth" / f"{mapping[0].name}.npy").write_bytes(b"junk")
+    tiny_room_copy = type(tiny_room)(views=mapping[:1], image_dir=str(bad))
+    with pytest.raises(InputError, match=r"\.npy: not a readable depth map"):
+        registered_depths(tiny_room_copy, mapping[:1])
