@@ -132,10 +132,12 @@ def _dist():
 
 
 def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
-              encoder=None, buffer: FeatureBuffer | None = None) -> SCRResult:
+              encoder=None, buffer: FeatureBuffer | None = None, observer=None) -> SCRResult:
     """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
     novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
-    kept there and a killed run resumes where it stopped."""
+    kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
+    is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
+    measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py)."""
     cfg = config if isinstance(config, SCRConfig) else SCRConfig.from_dict(config)
     reporter = reporter or _NullReporter()
     workdir = Path(workdir) if workdir is not None else (Path(reporter.workdir) if getattr(reporter, "workdir", None) else None)
@@ -226,6 +228,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
                               torch.ones_like(novel, dtype=torch.float32))
         loss, err, valid = ace_loss(coords.float(), pixels[mine].to(device), K[fr].to(device), R[fr].to(device),
                                     T[fr].to(device), circle_tau(it, N, cfg.tau_start, cfg.tau_end), weights)
+        if observer is not None:
+            observer(it, err.detach().float().cpu(), valid.cpu(), novel.cpu())
         opt.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(loss).backward(), scaler.step(opt), scaler.update()

@@ -70,6 +70,20 @@ def test_resume_after_cancel_equals_uninterrupted_run(tiny_scene, tmp_path):
     assert not list((tmp_path / "b").glob(".*tmp*"))  # atomic saves leave no temporaries
 
 
+def test_observer_sees_every_batch_with_mapping_and_novel_errors(tiny_scene):
+    """The hook behind benchmarks/bench_poi_errors.py: one call per iteration with the batch's
+    errors, validity and novel flags (poa: novel entries train alongside mapping ones)."""
+    mapping, novel = tiny_scene
+    seen = []
+    cfg = dict(TINY, mode="poa", iterations=12)
+    train_scr(cfg, mapping, novel, observer=lambda it, e, v, n: seen.append((it, e, v, n)))
+    assert [s[0] for s in seen] == list(range(12))
+    it, e, v, n = seen[-1]
+    assert e.shape == v.shape == n.shape == (256,) and n.dtype == torch.bool
+    assert 0 < int(n.sum()) < 256  # both kinds in a batch
+    assert torch.isfinite(e[v]).all() and float(e[v].min()) >= 0
+
+
 def test_bad_config_and_missing_novel_views(tiny_scene):
     mapping, _ = tiny_scene
     with pytest.raises(InputError, match="unknown settings.*head_depth"):
