@@ -98,10 +98,10 @@ def main(argv=None) -> int:
     if a.scene in ("synthetic", "both"):
         work = Path(a.workdir or tempfile.mkdtemp(prefix="poi_bench_3dgs_"))
         cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8)
-        from pipeline.synthetic_scene import load_depth
+        from pipeline.stages import registered_depths
 
         mapping = cap.views_of_kind("mapping")
-        depths = {v.name: load_depth(cap, v) for v in mapping} if a.depth_weight > 0 else None
+        depths = registered_depths(cap, mapping) if a.depth_weight > 0 else None
         run("synthetic", cap, mapping, cap.views_of_kind("query"), cfg, depths)
     if a.scene in ("redkitchen", "both"):
         frames = [a.frame_step * i for i in range(a.frames)]

@@ -77,6 +77,11 @@ class ExposureModel(nn.Module):
                 self.centre.copy_(self.mlp(self._reference).mean(0))
             self._reference = None
 
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        state = dict(state_dict)
+        state.setdefault("centre", torch.zeros(12))  # files and checkpoints written before centring
+        return super().load_state_dict(state, strict=strict, assign=assign)
+
     def _centre(self, dtype, device):
         if self._reference is None:
             return self.centre.to(dtype=dtype, device=device)
@@ -129,7 +134,5 @@ def load_exposure_model(path) -> ExposureModel:
     if not isinstance(data, dict) or data.get("format") != "poi-exposure-1":
         raise InputError(path, "not a PoI exposure model (missing format tag 'poi-exposure-1')")
     model = ExposureModel(**data["config"])
-    state = dict(data["state_dict"])
-    state.setdefault("centre", torch.zeros(12))  # files written before centring
-    model.load_state_dict(state)
+    model.load_state_dict(data["state_dict"])
     return model

@@ -696,16 +696,13 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     if config.exposure:
         exposure = ExposureModel(hidden=config.exposure_hidden)
         exposure_opt = torch.optim.Adam(exposure.parameters(), lr=config.lr_exposure)
-    if exposure is not None:
         exposure.set_reference(hists)  # training images' mean transform = identity (exposure.py)
     start, elapsed = 0, 0.0
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         stats = DensifyStats(**{k: v.clone() for k, v in ckpt["stats"].items()})
         if exposure is not None and ckpt["exposure"] is not None:
-            state = dict(ckpt["exposure"])
-            state.setdefault("centre", torch.zeros(12))
-            exposure.load_state_dict(state)
+            exposure.load_state_dict(ckpt["exposure"])
             exposure_opt.load_state_dict(ckpt["exposure_optimizer"])
         start, elapsed = int(ckpt["iteration"]), float(ckpt["elapsed"])
     _call(log, f"3DGS: {len(views)} views at {cams[0].width}x{cams[0].height}, init from {init_source}, "

@@ -305,15 +305,16 @@ def _gaussians_job(ws: Workspace, cfg: dict, reporter) -> dict:
     for old in ws.gaussians_dir.glob("checkpoint*.pt"):
         if old.name != f"checkpoint-{key}.pt":
             old.unlink()
-    depths = registered_depths(capture, capture.views_of_kind("mapping")) if tc.lambda_depth > 0 else None
+    depths = None
     if tc.lambda_depth > 0:
+        depths = registered_depths(capture, capture.views_of_kind("mapping")) or None
         reporter.log(f"depth supervision: {len(depths)} of {len(capture.views_of_kind('mapping'))} mapping views "
                      "have registered depth maps" if depths else
                      "gaussians.depth_weight is set but the capture has no registered depth maps (only the demo "
                      "room's exact depth qualifies; 7-Scenes depth is not registered to colour): trained without")
     model, exposure, stats = train_gaussians(capture, tc, progress=reporter.progress, should_stop=reporter.should_stop,
                                              log=reporter.log, checkpoint_path=ws.gaussians_dir / f"checkpoint-{key}.pt",
-                                             depths=depths or None)
+                                             depths=depths)
     if stats.get("status") == "cancelled":
         return {"status": "cancelled"}
     write_ply(ws.gaussians_ply, model)
@@ -544,10 +545,8 @@ def _train_job(ws: Workspace, cfg: dict, reporter) -> dict:
     torch.save(head_state(result.head), tmp)
     tmp.replace(ws.scr_dir / "head.pt")
     if cfg["scr"].get("export_layers", True):
-        from .exr_io import read_view_exr
+        from .exr_io import CELL_SIZE, image_size, read_header, read_view_exr
         from .report import write_mask_picture
-
-        from .exr_io import CELL_SIZE, image_size, read_header
 
         fractions = {}
         work_height = int(sc["buffer"].get("image_height", 480))
