@@ -9,7 +9,8 @@
   approximate).
 
 Prints settings, time and PSNR (raw render, and exposure-matched with the held-out image's
-histogram). Figures, never assertions::
+histogram; on the synthetic scene also over the held-out pixels that some training view sees,
+``psnr_test_covisible``: the rest of a held-out view was never observed). Figures, never assertions::
 
     .venv/bin/python benchmarks/bench_gaussian_train.py --scene both --iterations 2000
 """
@@ -55,22 +56,32 @@ def redkitchen_capture(frames, n_points: int, seed: int = 0) -> Capture:
     return cap
 
 
-def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfig, depths=None) -> dict:
+def covisible_masks(capture: Capture, test_views, train_views) -> dict:
+    """Per held-out view: the pixels whose surface some training view sees (exact depth, demo room)."""
+    from pipeline.synthetic_scene import covisible_mask, load_depth
+
+    train_depths = [load_depth(capture, v) for v in train_views]
+    return {v.name: covisible_mask(v, load_depth(capture, v), train_views, train_depths) for v in test_views}
+
+
+def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfig, depths=None, masks=None) -> dict:
     from pipeline.datasets import load_rgb
 
     t0 = time.perf_counter()
     model, exposure, stats = gt.train_gaussians(capture, cfg, views=train_views, depths=depths)
     seconds = time.perf_counter() - t0
     test_images = [load_rgb(capture.image_path(v)) for v in test_views]
-    ev = gt.evaluate_views(model, exposure, test_views, test_images, cfg)
+    ev = gt.evaluate_views(model, exposure, test_views, test_images, cfg, masks=masks)
     train_subset = train_views[:: max(1, len(train_views) // 6)]
     ev_train = gt.evaluate_views(model, exposure, train_subset,
                                  [load_rgb(capture.image_path(v)) for v in train_subset], cfg)
     row = {"scene": name, "train_views": len(train_views), "test_views": len(test_views),
            "resolution": stats["resolution"], "iterations": cfg.iterations, "init": stats["init"],
-           "gaussians": stats["gaussians"], "lambda_depth": cfg.lambda_depth, "seconds": round(seconds, 1),
+           "gaussians": stats["gaussians"], "sh_degree": cfg.sh_degree, "lambda_depth": cfg.lambda_depth, "seconds": round(seconds, 1),
            "psnr_test": round(ev["psnr"], 2), "psnr_test_exposure": round(ev["psnr_exposure"], 2),
            "psnr_train": round(ev_train["psnr"], 2)}
+    if masks is not None:
+        row.update(psnr_test_covisible=round(ev["psnr_masked"], 2), covisible_fraction=round(ev["masked_fraction"], 3))
     print(json.dumps(row), flush=True)
     return row
 
@@ -82,6 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-side", type=int, default=160, help="longest training image side (px)")
     ap.add_argument("--depth-weight", type=float, default=0.0,
                     help="synthetic: depth loss weight with the exact rendered depth (0: off)")
+    ap.add_argument("--sh-degree", type=int, default=3, help="highest SH degree (0: view-independent colour)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-gaussians", type=int, default=40_000, help="densification cap (CPU budget)")
     ap.add_argument("--frames", type=int, default=40, help="redkitchen: frames in the subset")
@@ -91,8 +103,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workdir", default=None, help="where the synthetic capture is rendered (cached)")
     a = ap.parse_args(argv)
     cfg = gt.TrainConfig.for_iterations(a.iterations, max_side=a.max_side, num_threads=a.threads,
-                                        max_gaussians=a.max_gaussians, lambda_depth=a.depth_weight)
-    print(f"# settings: iterations={a.iterations} max_side={a.max_side} threads={a.threads} "
+                                        max_gaussians=a.max_gaussians, lambda_depth=a.depth_weight,
+                                        sh_degree=a.sh_degree)
+    print(f"# settings: iterations={a.iterations} sh_degree={cfg.sh_degree} max_side={a.max_side} threads={a.threads} "
           f"lambda_dssim={cfg.lambda_dssim} densify_every={cfg.densify_every} until={cfg.densify_until} "
           f"opacity_reset_every={cfg.opacity_reset_every} max_gaussians={cfg.max_gaussians} exposure={cfg.exposure}", flush=True)
     if a.scene in ("synthetic", "both"):
@@ -102,7 +115,8 @@ def main(argv=None) -> int:
 
         mapping = cap.views_of_kind("mapping")
         depths = registered_depths(cap, mapping) if a.depth_weight > 0 else None
-        run("synthetic", cap, mapping, cap.views_of_kind("query"), cfg, depths)
+        queries = cap.views_of_kind("query")
+        run("synthetic", cap, mapping, queries, cfg, depths, masks=covisible_masks(cap, queries, mapping))
     if a.scene in ("redkitchen", "both"):
         frames = [a.frame_step * i for i in range(a.frames)]
         cap = redkitchen_capture(frames, n_points=20_000)

@@ -187,11 +187,20 @@ def depth_weight(config: "TrainConfig", iteration: int) -> float:
     return float(config.lambda_depth * config.lambda_depth_final_ratio ** t)
 
 
-def psnr(render, target) -> float:
-    """PSNR in dB of two images in [0, 1] (numpy or torch)."""
+def psnr(render, target, mask=None) -> float:
+    """PSNR in dB of two images in [0, 1] (numpy or torch); with a (H, W) boolean ``mask``, over
+    the masked pixels only."""
     a = torch.as_tensor(render, dtype=torch.float64).clamp(0, 1)
     b = torch.as_tensor(target, dtype=torch.float64)
-    mse = float(((a - b) ** 2).mean())
+    sq = (a - b) ** 2
+    if mask is not None:
+        m = torch.as_tensor(np.asarray(mask, dtype=bool))
+        if tuple(m.shape) != tuple(sq.shape[:2]):
+            raise ValueError(f"mask of shape {tuple(m.shape)} for an image of {tuple(sq.shape[:2])}")
+        if not bool(m.any()):
+            return float("nan")
+        sq = sq[m]
+    mse = float(sq.mean())
     return float("inf") if mse == 0 else -10.0 * math.log10(mse)
 
 
@@ -814,9 +823,12 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     return model, exposure, stats_out
 
 
-def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, images, config: TrainConfig) -> dict:
-    """Mean PSNR over views at training resolution: raw renders and exposure-matched renders."""
-    raw, matched = [], []
+def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, images, config: TrainConfig,
+                   masks=None) -> dict:
+    """Mean PSNR over views at training resolution: raw renders and exposure-matched renders.
+    With ``masks`` (by view name or in view order; boolean, any resolution: resized by nearest
+    neighbour), also the raw PSNR over the masked pixels (``psnr_masked``) and the masked fraction."""
+    raw, matched, masked, fraction = [], [], [], []
     for i, v in enumerate(views):
         w, h = training_size(v.camera, config)
         cam = v.camera.scaled(w, h)
@@ -826,8 +838,20 @@ def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, 
                                    background=config.background)
         raw.append(psnr(out["rgb_raw"], target))
         matched.append(psnr(out["rgb"], target))
-    return {"psnr": float(np.mean(raw)), "psnr_exposure": float(np.mean(matched)),
-            "psnr_per_view": raw, "views": len(views)}
+        if masks is not None:
+            import cv2
+
+            m = np.asarray(masks[v.name] if isinstance(masks, dict) else masks[i], dtype=np.uint8)
+            if m.shape != (h, w):
+                m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
+            masked.append(psnr(out["rgb_raw"], target, m.astype(bool)))
+            fraction.append(float(m.mean()))
+    result = {"psnr": float(np.mean(raw)), "psnr_exposure": float(np.mean(matched)),
+              "psnr_per_view": raw, "views": len(views)}
+    if masks is not None:
+        result.update(psnr_masked=float(np.nanmean(masked)), masked_fraction=float(np.mean(fraction)),
+                      psnr_masked_per_view=masked)
+    return result
 
 
 # ============================================================================ job entry point

@@ -444,6 +444,18 @@ def render_synthetic_capture(out_dir: str | os.PathLike, cfg: SyntheticCaptureCo
     return capture
 
 
+def _valid_depth(z: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(z) & (z > 0) & (z < 50)
+
+
+def backproject_pixels(view: View, xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """World points seen at integer pixels (xs, ys) with camera-z depth z (pixel centres at +0.5)."""
+    cam = view.camera
+    Xc = np.stack([(xs + 0.5 - cam.cx) / cam.fx * z, (ys + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
+    return (Xc - view.t) @ view.R  # R^T (Xc - t)
+
+
 def sparse_points_from_depth(views, images, depths, n_points: int, seed: int = 0):
     """Back-project random pixels of the mapping views into world points (an exact 'SfM' cloud)."""
     rng = np.random.default_rng(seed)
@@ -454,12 +466,9 @@ def sparse_points_from_depth(views, images, depths, n_points: int, seed: int = 0
         ys = rng.integers(0, H, per_view)
         xs = rng.integers(0, W, per_view)
         z = d[ys, xs]
-        ok = np.isfinite(z) & (z > 0) & (z < 50)
+        ok = _valid_depth(z)
         ys, xs, z = ys[ok], xs[ok], z[ok]
-        cam = v.camera
-        Xc = np.stack([(xs + 0.5 - cam.cx) / cam.fx * z, (ys + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
-        Xw = (Xc - v.t) @ v.R  # R^T (Xc - t)
-        pts.append(Xw)
+        pts.append(backproject_pixels(v, xs, ys, z))
         cols.append(img[ys, xs])
     pts = np.concatenate(pts) if pts else np.zeros((0, 3))
     cols = np.concatenate(cols).astype(np.uint8) if cols else np.zeros((0, 3), np.uint8)
@@ -483,6 +492,21 @@ def observation_counts(views, depths, points, rel_tol: float = 0.02) -> np.ndarr
         seen = np.abs(d[py, px] - z[idx]) < rel_tol * z[idx]
         counts[idx[seen]] += 1
     return counts
+
+
+def covisible_mask(view: View, depth: np.ndarray, other_views, other_depths, min_views: int = 1,
+                   rel_tol: float = 0.02) -> np.ndarray:
+    """Pixels of ``view`` whose surface point (from its exact depth) at least ``min_views`` of
+    ``other_views`` see unoccluded: the part of a held-out view that training views observed.
+    Pixels without valid depth (background) count as not covisible."""
+    H, W = depth.shape
+    ys, xs = np.mgrid[0:H, 0:W]
+    ys, xs, z = ys.ravel(), xs.ravel(), depth.ravel()
+    ok = _valid_depth(z)
+    counts = np.zeros(H * W, dtype=np.int32)
+    counts[ok] = observation_counts(other_views, other_depths, backproject_pixels(view, xs[ok], ys[ok], z[ok]),
+                                    rel_tol=rel_tol)
+    return (counts >= min_views).reshape(H, W)
 
 
 def load_depth(capture: Capture, view: View) -> np.ndarray:

@@ -52,6 +52,20 @@ def test_photometric_loss_is_l1_plus_weighted_dssim():
     assert gt.psnr(np.zeros((4, 4, 3)), np.full((4, 4, 3), 0.1)) == pytest.approx(20.0)
 
 
+def test_masked_psnr_counts_only_the_masked_pixels():
+    target = np.full((4, 4, 3), 0.1)
+    render = target.copy()
+    render[:, :2] = 0.0  # wrong by 0.1 on the left half, exact on the right
+    mask = np.zeros((4, 4), bool)
+    mask[:, 2:] = True
+    assert gt.psnr(render, target, mask) == float("inf")
+    assert gt.psnr(render, target, ~mask) == pytest.approx(20.0)
+    assert gt.psnr(render, target) == pytest.approx(20.0 + 10 * np.log10(2))
+    assert np.isnan(gt.psnr(render, target, np.zeros((4, 4), bool)))
+    with pytest.raises(ValueError, match="mask of shape"):
+        gt.psnr(render, target, np.ones((2, 2), bool))
+
+
 # ----------------------------------------------------------------------------- schedule and images
 
 def test_depth_loss_is_the_relative_error_where_target_and_render_exist():

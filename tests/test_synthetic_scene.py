@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.camera import project_points
 from pipeline.synthetic_scene import (
-    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, describe_room, load_depth, open_room,
+    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, covisible_mask, describe_room, load_depth, open_room,
     read_capture_json, render_synthetic_capture,
 )
 
@@ -63,6 +63,27 @@ def test_depth_matches_analytic_wall_distance(small_capture):
     d = load_depth(cap, v)
     # Every depth is within the room: the camera is inside a 4 x 3 x 2.5 m box.
     assert np.isfinite(d).all() and d.min() > 0.1 and d.max() < 5.5
+
+
+def test_covisible_mask_marks_what_other_views_see(small_capture):
+    """The held-out-PSNR mask: a view sees all of itself, nothing of the view facing the other way
+    (mapping cameras look outwards from an ellipse: view i and view i + 8 of 16 face opposite
+    walls), part of its neighbour; needing more views only removes pixels."""
+    cap, _ = small_capture
+    m = cap.views_of_kind("mapping")
+    d = {v.name: load_depth(cap, v) for v in m}
+    a = m[0]
+    itself = covisible_mask(a, d[a.name], [a], [d[a.name]])
+    assert itself.dtype == bool and itself.shape == d[a.name].shape and itself.mean() > 0.99
+    opposite = covisible_mask(a, d[a.name], [m[8]], [d[m[8].name]])
+    assert opposite.mean() < 0.02
+    neighbour = covisible_mask(a, d[a.name], [m[1]], [d[m[1].name]])
+    assert 0.3 < neighbour.mean() < 0.99
+    others = m[1:]
+    one = covisible_mask(a, d[a.name], others, [d[v.name] for v in others])
+    two = covisible_mask(a, d[a.name], others, [d[v.name] for v in others], min_views=2)
+    assert not (two & ~one).any() and two.mean() <= one.mean()
+    assert one.mean() >= neighbour.mean()
 
 
 def test_capture_json_round_trip_and_sparse_points(small_capture):
