@@ -13,6 +13,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from ..pipeline import blender_jobs
+from ..pipeline.config import DEFAULTS
 from ..pipeline.errors import PoIError
 from .preferences import get_preferences
 
@@ -36,7 +37,7 @@ class PoITrainJob(bpy.types.PropertyGroup):
                                   "(the same layout as pipeline/run.py)", subtype="DIR_PATH", default="//poi_workspace")
     image_dir: StringProperty(name="Images", description="Folder of the capture's photos (default: the folder "
                               "recorded at import)", subtype="DIR_PATH", default="")
-    gaussian_iterations: IntProperty(name="3DGS Iterations", min=1, default=1500,
+    gaussian_iterations: IntProperty(name="3DGS Iterations", min=1, default=DEFAULTS["gaussians"]["iterations"],
                                      description="Training iterations of the Gaussian model (when no .ply is imported)")
     dataset_dir: StringProperty(name="Capture", description="Folder of the mapping capture (7-Scenes layout)",
                                 subtype="DIR_PATH", default="")
@@ -45,7 +46,8 @@ class PoITrainJob(bpy.types.PropertyGroup):
     jobs_dir: StringProperty(name="Jobs Folder", description="Each training run gets its own folder in here",
                              subtype="DIR_PATH", default="//poi_jobs")
     mode: EnumProperty(name="Mode", items=MODES, default="poi")
-    iterations: IntProperty(name="Iterations", min=1, default=3000)
+    iterations: IntProperty(name="Iterations", min=1, default=DEFAULTS["scr"]["iterations"],
+                            description="SCR training iterations (the pipeline's default, scr.iterations)")
     seed: IntProperty(name="Seed", min=0, default=0)
     # Job state, written by pipeline.blender_jobs
     kind: StringProperty(name="Job Kind", default="")

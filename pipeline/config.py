@@ -59,7 +59,9 @@ DEFAULTS: dict = {
     # refiner_options: passed to the refiner backend (e.g. {"allow_download": false, "device": "cuda",
     # "batch_size": 4, "size_mode": "pad"}), see docs/refine.md.
     "render": {"refiner": "none", "refiner_model": "", "refiner_options": {}, "backend": "auto"},
-    "scr": {"mode": "poi", "seed": 0},
+    # SCR iterations (x 5120 pixels): measured on redkitchen (docs/scr.md), 6000 beat 2000 for every
+    # mode (base 1.87 -> 1.42 cm, 3 seeds) and let the PoI gate open on a trained head, at ~190 s on 2 cores.
+    "scr": {"mode": "poi", "seed": 0, "iterations": 6000},
     "evaluate": {"ransac": "poselib"},  # measured more accurate than cv2 USAC (docs/scr.md)
     "job": {"python": ""},
 }

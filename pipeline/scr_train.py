@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .config import DEFAULTS
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
 from .errors import InputError
 from .poi_filter import MODES, PoIFilter
@@ -35,7 +36,7 @@ class SCRConfig:
     buffer: BufferConfig = field(default_factory=BufferConfig)
     head_width: int = 256
     head_blocks: int = 1
-    iterations: int = 2000
+    iterations: int = DEFAULTS["scr"]["iterations"]
     batch_size: int = 5120
     lr_max: float = 0.005
     weight_decay: float = 0.01

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .capture import Capture, View, read_capture_json, write_capture_json
+from .config import DEFAULTS
 from .errors import InputError, StageError
 from .workspace import Stage, Workspace, fingerprint, run_stage, write_json_atomic
 
@@ -534,7 +535,7 @@ def _train_job(ws: Workspace, cfg: dict, reporter) -> dict:
     mapping = capture.views_of_kind("mapping")
     sc = scr_config(cfg, capture)
     # checkpoints every tenth of the run (at least 50 iterations apart), so a killed job resumes
-    sc.setdefault("checkpoint_every", max(50, int(sc.get("iterations", 2000)) // 10))
+    sc.setdefault("checkpoint_every", max(50, int(sc.get("iterations", DEFAULTS["scr"]["iterations"])) // 10))
     use_refined = bool(cfg["scr"].get("use_refined", True))
     novel = novel_view_images(ws, use_refined) if sc.get("mode", "poi") != "base" else []
     result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=reporter, image_root=capture.image_dir)

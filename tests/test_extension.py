@@ -51,6 +51,7 @@ if enabled:
     ops["export"] = sorted(bpy.ops.poi.export_colmap(directory=out, binary=False))
     ops["panel"] = hasattr(bpy.types, "POI_PT_capture")
     ops["file_handler"] = hasattr(bpy.types, "POI_FH_colmap")
+    ops["train_defaults"] = [scene.poi_train.iterations, scene.poi_train.gaussian_iterations]
     try:  # an operator that reports an error raises RuntimeError in scripts
         bpy.ops.poi.import_colmap(filepath=os.path.join(out, "nothing_here"))
         ops["bad"] = "no error"
@@ -75,6 +76,10 @@ def test_install_enable_and_run_operators_in_bpy(extension_zip, tmp_path, mauper
     assert r["import"] == ["FINISHED"] and r["cameras"] == 4 and r["ids"] == [1, 2, 3, 4]
     assert r["export"] == ["FINISHED"] and r["panel"] and r["file_handler"]
     assert "nothing_here: no such COLMAP model folder" in r["bad"]
+    from pipeline.config import DEFAULTS
+
+    # the Train panel starts from the pipeline's defaults (one code path, one set of defaults)
+    assert r["train_defaults"] == [DEFAULTS["scr"]["iterations"], DEFAULTS["gaussians"]["iterations"]]
     import pycolmap
 
     a = pycolmap.Reconstruction(str(maupertuis / "reconstruction"))
