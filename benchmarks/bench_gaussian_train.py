@@ -36,13 +36,14 @@ def shared_data() -> Path:
     return Path(os.environ.get("POI_SHARED_DATA", ROOT.parent / "shared" / "data")).resolve()
 
 
-def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_query: int):
+def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_query: int, n_mapping_up: int = 0):
     from pipeline.synthetic_scene import SyntheticCaptureConfig, read_capture_json, render_synthetic_capture
 
     marker = folder / "capture.json"
     if marker.exists():
         return read_capture_json(marker)
-    cfg = SyntheticCaptureConfig(n_mapping=n_mapping, n_query=n_query, width=width, height=height)
+    cfg = SyntheticCaptureConfig(n_mapping=n_mapping, n_query=n_query, width=width, height=height,
+                                 n_mapping_up=n_mapping_up)
     return render_synthetic_capture(folder, cfg)
 
 
@@ -99,6 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=40, help="redkitchen: frames in the subset")
     ap.add_argument("--frame-step", type=int, default=6, help="redkitchen: frame-number step (files step by 2)")
     ap.add_argument("--mapping", type=int, default=48, help="synthetic: mapping (training) views, as the demo")
+    ap.add_argument("--mapping-up", type=int, default=0,
+                    help="synthetic: extra mapping views looking up (they observe the tops of the walls)")
     ap.add_argument("--holdout", type=int, default=8, help="redkitchen: every n-th subset frame is held out")
     ap.add_argument("--workdir", default=None, help="where the synthetic capture is rendered (cached)")
     a = ap.parse_args(argv)
@@ -110,7 +113,7 @@ def main(argv=None) -> int:
           f"opacity_reset_every={cfg.opacity_reset_every} max_gaussians={cfg.max_gaussians} exposure={cfg.exposure}", flush=True)
     if a.scene in ("synthetic", "both"):
         work = Path(a.workdir or tempfile.mkdtemp(prefix="poi_bench_3dgs_"))
-        cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8)
+        cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8, a.mapping_up)
         from pipeline.stages import registered_depths
 
         mapping = cap.views_of_kind("mapping")

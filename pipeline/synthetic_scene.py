@@ -39,6 +39,9 @@ class SyntheticCaptureConfig:
     samples: int = 4
     seed: int = 0
     sparse_points: int = 4000
+    # Extra mapping cameras looking up (pitch +0.3 rad over the first ring, same ellipse, headings
+    # shifted by half a step): n_mapping_up more views that observe the tops of the walls.
+    n_mapping_up: int = 0
 
 
 # ------------------------------------------------------------------------------------- scene build
@@ -197,6 +200,10 @@ def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
         phi = 2 * math.pi * i / cfg.n_mapping
         mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), -0.25 + 0.2 * math.sin(5 * phi),
                             f"map_{i:03d}", "mapping"))
+    for i in range(cfg.n_mapping_up):
+        phi = 2 * math.pi * (i + 0.5) / cfg.n_mapping_up
+        mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), 0.05 + 0.2 * math.sin(5 * phi),
+                            f"map_{cfg.n_mapping + i:03d}", "mapping"))
     query = []
     for j in range(cfg.n_query):
         phi = 2 * math.pi * (j + 0.5) / cfg.n_query + rng.uniform(-0.1, 0.1)

@@ -6,8 +6,8 @@ import pytest
 
 from pipeline.camera import project_points
 from pipeline.synthetic_scene import (
-    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, covisible_mask, describe_room, load_depth, open_room,
-    read_capture_json, render_synthetic_capture,
+    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, camera_path, covisible_mask, describe_room, load_depth,
+    open_room, read_capture_json, render_synthetic_capture,
 )
 
 
@@ -84,6 +84,22 @@ def test_covisible_mask_marks_what_other_views_see(small_capture):
     two = covisible_mask(a, d[a.name], others, [d[v.name] for v in others], min_views=2)
     assert not (two & ~one).any() and two.mean() <= one.mean()
     assert one.mean() >= neighbour.mean()
+
+
+def test_upward_mapping_views_are_added_without_moving_the_others():
+    """``n_mapping_up`` adds mapping cameras that look higher (they observe the tops of the walls);
+    the first ring and the queries stay where they were."""
+    base_map, base_query = camera_path(SyntheticCaptureConfig(n_mapping=24, n_query=8))
+    mapping, query = camera_path(SyntheticCaptureConfig(n_mapping=24, n_query=8, n_mapping_up=8))
+    assert len(mapping) == 32 and len({v.name for v in mapping}) == 32
+    for a, b in zip(base_map + base_query, mapping[:24] + query):
+        assert a.name == b.name
+        np.testing.assert_allclose(a.R, b.R)
+        np.testing.assert_allclose(a.t, b.t)
+    # camera forward axis (COLMAP +z) in world coordinates: its z component is the upward pitch
+    up_ring = np.array([v.R[2, 2] for v in mapping[24:]])
+    first_ring = np.array([v.R[2, 2] for v in mapping[:24]])
+    assert up_ring.mean() > first_ring.mean() + 0.2 and (up_ring > first_ring.min()).all()
 
 
 def test_capture_json_round_trip_and_sparse_points(small_capture):
