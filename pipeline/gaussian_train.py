@@ -206,6 +206,16 @@ def psnr(render, target, mask=None) -> float:
 
 # ============================================================================ images
 
+def _resize_nearest(arr: np.ndarray, size) -> np.ndarray:
+    """A per-pixel map (depth, mask) brought to ``size`` = (width, height), nearest neighbour."""
+    import cv2
+
+    arr = np.ascontiguousarray(arr)
+    if (arr.shape[1], arr.shape[0]) == tuple(size):
+        return arr
+    return cv2.resize(arr, tuple(int(x) for x in size), interpolation=cv2.INTER_NEAREST)
+
+
 def training_size(camera: PinholeCamera, config: TrainConfig) -> tuple[int, int]:
     """(width, height) used for training a view with ``camera``."""
     w, h = camera.width / config.downscale, camera.height / config.downscale
@@ -669,8 +679,6 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     hists = [luminance_histogram(img) for img in targets]
     depth_targets = [None] * len(views)
     if depths is not None and config.lambda_depth > 0:
-        import cv2
-
         for i, v in enumerate(views):
             d = depths.get(v.name) if isinstance(depths, dict) else depths[i]
             if d is None:
@@ -678,9 +686,7 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
             d = np.nan_to_num(np.asarray(d, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
             if d.ndim != 2:
                 raise InputError(v.name, f"depth map must be (H, W), got shape {d.shape}")
-            if (d.shape[1], d.shape[0]) != (cams[i].width, cams[i].height):
-                d = cv2.resize(d, (cams[i].width, cams[i].height), interpolation=cv2.INTER_NEAREST)
-            depth_targets[i] = torch.from_numpy(np.ascontiguousarray(d))
+            depth_targets[i] = torch.from_numpy(_resize_nearest(d, (cams[i].width, cams[i].height)))
     extent = scene_extent(views)
 
     ckpt = None
@@ -839,11 +845,7 @@ def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, 
         raw.append(psnr(out["rgb_raw"], target))
         matched.append(psnr(out["rgb"], target))
         if masks is not None:
-            import cv2
-
-            m = np.asarray(masks[v.name] if isinstance(masks, dict) else masks[i], dtype=np.uint8)
-            if m.shape != (h, w):
-                m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
+            m = _resize_nearest(np.asarray(masks[v.name] if isinstance(masks, dict) else masks[i], dtype=np.uint8), (w, h))
             masked.append(psnr(out["rgb_raw"], target, m.astype(bool)))
             fraction.append(float(m.mean()))
     result = {"psnr": float(np.mean(raw)), "psnr_exposure": float(np.mean(matched)),

@@ -333,11 +333,12 @@ def _gaussians_job(ws: Workspace, cfg: dict, reporter) -> dict:
 
 def registered_depths(capture: Capture, views) -> dict:
     """Depth maps registered to the images, by view name: the demo room's exact depth
-    (``<image dir>/depth/<view>.npy``, metric camera z). Other captures have none."""
-    folder = Path(capture.image_dir or ".") / "depth"
+    (:func:`synthetic_scene.depth_path`, metric camera z). Other captures have none."""
+    from .synthetic_scene import depth_path
+
     out = {}
     for v in views:
-        path = folder / f"{v.name}.npy"
+        path = depth_path(capture.image_dir, v.name)
         if path.is_file():
             try:
                 out[v.name] = np.load(path)

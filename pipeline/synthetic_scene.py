@@ -435,7 +435,7 @@ def render_synthetic_capture(out_dir: str | os.PathLike, cfg: SyntheticCaptureCo
         os.remove(scene.render.filepath)
         srgb = (linear_to_srgb(rgb_lin) * 255.0 + 0.5).astype(np.uint8)
         cv2.imwrite(str(out / "images" / f"{v.name}.png"), cv2.cvtColor(srgb, cv2.COLOR_RGB2BGR))
-        np.save(out / "depth" / f"{v.name}.npy", depth.astype(np.float32))
+        np.save(depth_path(out, v.name), depth.astype(np.float32))
         images[v.name] = srgb
         depths[v.name] = depth
         bpy.data.objects.remove(obj)
@@ -516,5 +516,11 @@ def covisible_mask(view: View, depth: np.ndarray, other_views, other_depths, min
     return (counts >= min_views).reshape(H, W)
 
 
+def depth_path(image_dir, view_name: str) -> Path:
+    """Where a rendered capture keeps a view's exact depth map: ``<image dir>/depth/<view>.npy``
+    (metric camera z, float32, registered to the view's image)."""
+    return Path(image_dir or ".") / "depth" / f"{view_name}.npy"
+
+
 def load_depth(capture: Capture, view: View) -> np.ndarray:
-    return np.load(Path(capture.image_dir) / "depth" / f"{view.name}.npy")
+    return np.load(depth_path(capture.image_dir, view.name))
