@@ -13,6 +13,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..pipeline.config import DEFAULTS
 from ..pipeline.errors import PoIError
 from .preferences import get_preferences
 
@@ -41,14 +42,15 @@ STRATEGY_ITEMS = [
 
 
 class PoINovelViews(bpy.types.PropertyGroup):
-    strategy: EnumProperty(name="Strategy", items=STRATEGY_ITEMS, default="neighbourhood")
-    count: IntProperty(name="Count", description="Size of the novel set, locked cameras included", min=1, default=50)
-    seed: IntProperty(name="Seed", min=0, default=0)
+    strategy: EnumProperty(name="Strategy", items=STRATEGY_ITEMS, default=DEFAULTS["novel"]["strategy"])
+    count: IntProperty(name="Count", description="Size of the novel set, locked cameras included", min=1,
+                       default=DEFAULTS["novel"]["count"])
+    seed: IntProperty(name="Seed", min=0, default=DEFAULTS["novel"]["seed"])
     neighbours: IntProperty(name="Neighbours", description="Nearest poses to interpolate towards", min=0, default=4)
     max_translation: FloatProperty(name="Max Offset", description="Largest random camera move", min=0.0,
-                                   default=0.10, subtype="DISTANCE", unit="LENGTH")
+                                   default=DEFAULTS["novel"]["max_translation"], subtype="DISTANCE", unit="LENGTH")
     max_rotation_deg: FloatProperty(name="Max Turn (°)", description="Largest random camera rotation, degrees",
-                                    min=0.0, max=180.0, default=10.0)
+                                    min=0.0, max=180.0, default=DEFAULTS["novel"]["max_rotation_deg"])
     margin: FloatProperty(name="Margin", description="Growth of the camera-centre box", min=0.0, default=0.25,
                           subtype="DISTANCE", unit="LENGTH")
     use_box: BoolProperty(name="Custom Box", description="Keep cameras inside the box below instead", default=False)

@@ -25,6 +25,7 @@ import numpy as np
 
 from .camera import PinholeCamera, matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix
 from .capture import Capture, View
+from .config import DEFAULTS
 from .errors import InputError
 
 STRATEGIES = ("neighbourhood", "fisher")
@@ -41,15 +42,16 @@ class SamplingSettings:
     Distances are in scene units (metres for 7-Scenes), angles in degrees.
     """
 
-    strategy: str = "neighbourhood"
-    count: int = 50
-    seed: int = 0
+    # the defaults a user meets in the add-on's panel and in ``run.py`` alike (pipeline.config)
+    strategy: str = DEFAULTS["novel"]["strategy"]
+    count: int = DEFAULTS["novel"]["count"]
+    seed: int = DEFAULTS["novel"]["seed"]
     # neighbourhood: interpolate between each anchor and one of its k nearest neighbours in pose
     # space (distance = |dc| + rotation_weight * angle in radians), then perturb.
     neighbours: int = 4
     rotation_weight: float = 0.5
-    max_translation: float = 0.10
-    max_rotation_deg: float = 10.0
+    max_translation: float = DEFAULTS["novel"]["max_translation"]
+    max_rotation_deg: float = DEFAULTS["novel"]["max_rotation_deg"]
     # bounds: camera-centre box of the anchors grown by ``margin`` unless a user box is given.
     margin: float = 0.25
     box_min: tuple | None = None

@@ -52,6 +52,8 @@ if enabled:
     ops["panel"] = hasattr(bpy.types, "POI_PT_capture")
     ops["file_handler"] = hasattr(bpy.types, "POI_FH_colmap")
     ops["train_defaults"] = [scene.poi_train.iterations, scene.poi_train.gaussian_iterations]
+    nv = scene.poi_novel_views
+    ops["novel_defaults"] = [nv.strategy, nv.count, nv.seed, round(nv.max_translation, 6), round(nv.max_rotation_deg, 6)]
     try:  # an operator that reports an error raises RuntimeError in scripts
         bpy.ops.poi.import_colmap(filepath=os.path.join(out, "nothing_here"))
         ops["bad"] = "no error"
@@ -80,6 +82,9 @@ def test_install_enable_and_run_operators_in_bpy(extension_zip, tmp_path, mauper
 
     # the Train panel starts from the pipeline's defaults (one code path, one set of defaults)
     assert r["train_defaults"] == [DEFAULTS["scr"]["iterations"], DEFAULTS["gaussians"]["iterations"]]
+    novel = DEFAULTS["novel"]  # the Novel Views panel offers what run.py samples by default
+    assert r["novel_defaults"] == [novel["strategy"], novel["count"], novel["seed"], novel["max_translation"],
+                                   novel["max_rotation_deg"]]
     import pycolmap
 
     a = pycolmap.Reconstruction(str(maupertuis / "reconstruction"))
