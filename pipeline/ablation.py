@@ -7,6 +7,7 @@ table (mean and spread over seeds) goes to ``ablation/ablation.md`` and ``ablati
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -76,9 +77,11 @@ def run_ablation(workspace, cfg: dict, modes=("base", "poa", "por", "poi"), seed
             if mode == "poi":
                 kept = results[name]["train"].get("poi_kept")
     table = summarise(results)
-    write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table})
-    (ws.root / "ablation" / "ablation.md").write_text(ablation_markdown(table))
-    print(ablation_markdown(table))
+    paired = paired_differences(results)
+    write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table, "paired": paired})
+    md = ablation_markdown(table) + paired_markdown(paired)
+    (ws.root / "ablation" / "ablation.md").write_text(md)
+    print(md)
     return table
 
 
@@ -105,6 +108,63 @@ def summarise(results: dict) -> dict:
                      "train_s_mean": float(np.mean([r["train"].get("seconds") or 0 for r in runs])),
                      "poi_fraction": float(np.mean([r["train"].get("poi_fraction") or 0 for r in runs]))}
     return out
+
+
+def paired_differences(results: dict, reference: str = "poi") -> dict:
+    """``reference`` against each other mode on the seeds both ran: the per-seed differences of the
+    median translation error (reference minus other, cm; negative = reference better), their mean
+    and sample sd, how many seeds the reference wins, and a two-sided paired t-test. Seeds differ in
+    head initialisation, sampling and (por) which pixels are drawn, while capture and novel views are
+    shared, so a paired test separates a mode's effect from the seed-to-seed spread."""
+    by_mode: dict[str, dict[int, float]] = {}
+    for r in results.values():
+        by_mode.setdefault(r["mode"], {})[int(r["seed"])] = float(r["eval"]["median_translation_cm"])
+    ref = by_mode.get(reference, {})
+    out = {}
+    for mode, runs in sorted(by_mode.items()):
+        seeds = sorted(set(ref) & set(runs))
+        if mode == reference or not seeds:
+            continue
+        d = np.array([ref[s] - runs[s] for s in seeds])
+        entry = {"reference": reference, "seeds": seeds, "differences_cm": d.tolist(),
+                 "mean_cm": float(d.mean()), "wins": int((d < 0).sum()), "ties": int((d == 0).sum())}
+        if len(d) >= 2:
+            sd = float(d.std(ddof=1))
+            entry["sd_cm"] = sd
+            if sd > 0:
+                t = float(d.mean() / (sd / math.sqrt(len(d))))
+                entry["t"] = t
+                entry["p_two_sided"] = student_t_two_sided_p(t, len(d) - 1)
+        out[mode] = entry
+    return out
+
+
+def student_t_two_sided_p(t: float, df: int, steps: int = 4000) -> float:
+    """P(|T| >= |t|) for Student's t with ``df`` degrees of freedom: Simpson's rule on the density
+    from 0 to |t| (no scipy in the pinned environment; accurate to ~1e-9 for the t of a few seeds)."""
+    t = abs(float(t))
+    if t == 0:
+        return 1.0
+    c = math.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
+    xs = np.linspace(0.0, t, 2 * steps + 1)
+    f = c * (1 + xs ** 2 / df) ** (-(df + 1) / 2)
+    h = t / (2 * steps)
+    half = h / 3 * (f[0] + f[-1] + 4 * f[1:-1:2].sum() + 2 * f[2:-1:2].sum())
+    return float(min(1.0, max(0.0, 1 - 2 * half)))
+
+
+def paired_markdown(paired: dict) -> str:
+    if not paired:
+        return ""
+    lines = ["", "| paired (median t, cm) | seeds | mean difference | sd | wins | t | p (two-sided) |",
+             "|---|---|---|---|---|---|---|"]
+    for mode, e in paired.items():
+        sd = f"{e['sd_cm']:.3f}" if "sd_cm" in e else "-"
+        t = f"{e['t']:.2f}" if "t" in e else "-"
+        p = f"{e['p_two_sided']:.3f}" if "p_two_sided" in e else "-"
+        lines.append(f"| {e['reference']} - {mode} | {len(e['seeds'])} | {e['mean_cm']:+.3f} | {sd} | "
+                     f"{e['wins']} of {len(e['seeds'])} | {t} | {p} |")
+    return "\n".join(lines) + "\n"
 
 
 def ablation_markdown(table: dict) -> str:

@@ -200,6 +200,11 @@ def test_ablation_modes_on_the_demo_workspace(demo):
     md = (ws / "ablation" / "ablation.md").read_text()
     assert "| 3dgs+poi |" in md and "| dif+poi |" in md and "| base |" in md
     assert set(table) == {"base", "poi", "por", "poi_3dgs"}
+    paired = result["paired"]  # poi against each other mode on the shared seed
+    assert set(paired) == {"base", "por", "poi_3dgs"}
+    assert paired["base"]["mean_cm"] == pytest.approx(runs["poi_s0"]["eval"]["median_translation_cm"]
+                                                      - runs["base_s0"]["eval"]["median_translation_cm"])
+    assert "| poi - base | 1 |" in md
 
 
 def test_run_killed_during_scr_training_resumes_without_redoing_earlier_stages(demo):
