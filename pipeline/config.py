@@ -21,7 +21,9 @@ DEFAULTS: dict = {
         "path": "",
         "images": "",
         "name": "",
-        # 7-Scenes: every n-th frame is a query, the rest are mapping frames.
+        # 7-Scenes / COLMAP: every n-th frame is a query, the rest are mapping frames. Optional
+        # "query_block": k holds out runs of k consecutive frames instead (every n-th run), leaving
+        # gaps in the mapping trajectory (benchmarks/redkitchen_gaps.toml).
         "query_every": 8,
         "max_frames": 0,
         "image_width": 0,  # 0: native size

@@ -93,6 +93,17 @@ def _write_colmap(views, points, colors, out_dir: Path, capture: Capture | None 
 
 # ------------------------------------------------------------------------------------- capture
 
+def _query_split(scene: dict) -> tuple[int, int]:
+    """``(query_every, query_block)``: every ``query_every``-th run of ``query_block`` consecutive
+    frames is held out as queries. ``query_block`` is optional (1: single frames, interleaved with
+    mapping frames; larger: gaps in the mapping trajectory that novel views must bridge)."""
+    every = int(scene["query_every"] or 0)
+    block = scene.get("query_block", 1)
+    if not isinstance(block, int) or isinstance(block, bool) or block < 1:
+        raise InputError("config", f"scene.query_block must be a whole number >= 1, not {block!r}")
+    return every, block
+
+
 def stage_capture(ws: Workspace, cfg: dict) -> dict:
     """Bring the scene's capture into the workspace (capture.json + a COLMAP model)."""
     scene = cfg["scene"]
@@ -113,10 +124,10 @@ def stage_capture(ws: Workspace, cfg: dict) -> dict:
         capture, warnings = colmap_io.read_model(scene["path"], image_dir=scene["images"] or None)
         for w in warnings:
             _log(f"[capture] warning: {w}")
-        every = int(scene["query_every"] or 0)
-        if every > 1:  # hold out every n-th image as a query (its model pose is the reference)
+        every, block = _query_split(scene)
+        if every > 1:  # hold out every n-th image (or run of images) as a query (its model pose is the reference)
             for i, v in enumerate(sorted(capture.views, key=lambda v: v.name)):
-                if i % every == every - 1:
+                if (i // block) % every == every - 1:
                     v.kind = "query"
         for v in capture.views:  # absolute image paths: the workspace does not copy the photos
             p = capture.image_path(v)
@@ -131,9 +142,9 @@ def stage_capture(ws: Workspace, cfg: dict) -> dict:
         if int(scene["max_frames"] or 0) > 0:
             step = max(1, len(views) // int(scene["max_frames"]))
             views = views[::step][: int(scene["max_frames"])]
-        every = int(scene["query_every"] or 0)
+        every, block = _query_split(scene)
         for i, v in enumerate(views):
-            v.kind = "query" if every > 1 and i % every == every // 2 else "mapping"
+            v.kind = "query" if every > 1 and (i // block) % every == every // 2 else "mapping"
             p = capture.image_path(v)
             v.image_path = str(p) if p is not None else None
         keep = int(scene.get("max_mapping", 0) or 0)

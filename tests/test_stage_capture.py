@@ -2,6 +2,7 @@
 setting (a few mapping frames), 3DGS start points from the depth maps, and the COLMAP model."""
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -72,3 +73,24 @@ def test_novel_anchors_mapping_query_or_a_user_pose_file(tmp_path, redkitchen):
     cfg["novel"]["anchors"] = str(tmp_path / "missing.json")
     with pytest.raises(InputError, match="missing.json.*no such views.json"):
         novel_anchors(capture, cfg)
+
+
+def test_query_block_holds_out_runs_of_consecutive_frames(tmp_path, redkitchen):
+    """``scene.query_block``: queries come in runs (gaps in the mapping trajectory), every
+    ``query_every``-th run; a bad value names the setting."""
+    import pytest
+
+    from pipeline.errors import InputError
+
+    _, cap = _capture(tmp_path / "a", redkitchen, query_every=8, query_block=8)
+    kinds = [v["kind"] for v in cap["views"]]
+    starts = [i for i, k in enumerate(kinds) if k == "query" and (i == 0 or kinds[i - 1] != "query")]
+    runs = [len(list(g)) for k, g in itertools.groupby(kinds) if k == "query"]
+    # 300 frames = 37.5 runs of 8; runs 4, 12, 20, 28, 36 (every 8th, from the middle one) are queries
+    assert len(kinds) == 300 and runs == [8] * 5
+    assert starts == [4 * 8, 12 * 8, 20 * 8, 28 * 8, 36 * 8]
+    # names sort in frame order: each query run is a contiguous stretch of the sequence
+    names = [v["name"] for v in cap["views"]]
+    assert names == sorted(names)
+    with pytest.raises(InputError, match="query_block"):
+        _capture(tmp_path / "b", redkitchen, query_every=8, query_block=0)
