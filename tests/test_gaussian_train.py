@@ -73,10 +73,10 @@ def test_depth_loss_is_the_relative_error_where_target_and_render_exist():
     alpha = torch.tensor([[1.0, 0.9], [0.2, 1.0]])
     target = torch.tensor([[2.5, 3.0], [4.0, 0.0]])  # (1, 0): barely covered; (1, 1): unknown depth
     loss = gt.depth_loss(depth, alpha, target)
-    assert float(loss) == pytest.approx((0.5 / 2.5 + 0.0) / 2)
+    assert loss.item() == pytest.approx((0.5 / 2.5 + 0.0) / 2)
     loss.backward()
     assert depth.grad[1, 0] == 0 and depth.grad[1, 1] == 0 and depth.grad[0, 0] < 0
-    assert float(gt.depth_loss(depth, alpha, torch.zeros(2, 2))) == 0.0
+    assert gt.depth_loss(depth, alpha, torch.zeros(2, 2)).item() == 0.0
     cfg = gt.TrainConfig(iterations=100, lambda_depth=0.5)
     assert gt.depth_weight(cfg, 0) == pytest.approx(0.5) and gt.depth_weight(cfg, 100) == pytest.approx(0.005)
     assert gt.depth_weight(gt.TrainConfig(iterations=100), 50) == 0.0
