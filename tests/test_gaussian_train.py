@@ -179,11 +179,11 @@ def test_exposure_transforms_are_centred_on_the_training_images():
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.5)
     uncentred = torch.stack([model.affine(h) for h in hists]).mean(0)
-    assert float((uncentred - torch.eye(3, 4)).abs().max()) > 1e-3  # random weights: not centred
+    assert (uncentred - torch.eye(3, 4)).abs().max().item() > 1e-3  # random weights: not centred
     model.set_reference(hists)
     affines = torch.stack([model.affine(h) for h in hists])
     assert torch.allclose(affines.mean(0), torch.eye(3, 4), atol=1e-6)
-    assert float((affines[0] - affines[2]).abs().max()) > 1e-3  # the images still differ
+    assert (affines[0] - affines[2]).abs().max().item() > 1e-3  # the images still differ
     affines.sum().backward()  # the centre follows the MLP (gradients flow through it)
     assert model.mlp[0].weight.grad is not None
     other = luminance_histogram(rng.uniform(0, 0.5, (12, 12, 3)))
@@ -233,7 +233,7 @@ def test_densify_clones_small_splits_large_and_prunes_transparent():
     split = [i for i, v in enumerate(ids) if v == 1]
     assert torch.allclose(params["log_scales"][split].exp(), (big_scale / 1.6).expand(2, 3))
     d = (params["means"][split] - torch.tensor([1.0, 0, 0])).norm(dim=1)
-    assert float(d.max()) > 1e-3 and float(d.max()) < 0.5  # samples of the large Gaussian
+    assert 1e-3 < d.max().item() < 0.5  # samples of the large Gaussian
     clones = [i for i, v in enumerate(ids) if v == 0]
     assert torch.equal(params["means"][clones[0]], params["means"][clones[1]])
     # the optimizer holds exactly the new tensors, with moments resized
@@ -271,8 +271,8 @@ def test_opacity_reset_caps_opacity_and_clears_its_moments():
     before = params["opacity_logits"].detach().clone()
     gt.reset_opacity(params, opt)
     op = torch.sigmoid(params["opacity_logits"].detach())
-    assert float(op[0]) == pytest.approx(0.01, rel=1e-5)
-    assert float(params["opacity_logits"][1]) == pytest.approx(float(before[1]))
+    assert op[0].item() == pytest.approx(0.01, rel=1e-5)
+    assert params["opacity_logits"][1].item() == pytest.approx(float(before[1]))
     assert float(opt.state[params["opacity_logits"]]["exp_avg"].abs().sum()) == 0
     assert float(opt.state[params["means"]]["exp_avg"].abs().sum()) > 0
 
