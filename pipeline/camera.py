@@ -54,6 +54,20 @@ class PinholeCamera:
         return replace(self, width=int(width), height=int(height))
 
 
+def resize_nearest(arr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A per-pixel (or per-cell) map of a view -- depth, mask, error, scene coordinates, up to 4
+    channels -- brought to ``width x height`` pixels, nearest neighbour, dtype kept (the map for
+    :meth:`PinholeCamera.scaled`)."""
+    import cv2
+
+    a = np.asarray(arr)
+    if a.shape[:2] == (height, width):
+        return a
+    out = cv2.resize(np.ascontiguousarray(a, dtype=np.float32), (int(width), int(height)),
+                     interpolation=cv2.INTER_NEAREST)
+    return out.astype(a.dtype)
+
+
 def check_rotation(R: np.ndarray, tol: float = 1e-5) -> None:
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .camera import PinholeCamera
+from .camera import PinholeCamera, resize_nearest
 from .errors import InputError, StageError
 from .exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
 from .gaussians import GaussianModel, read_ply, write_ply
@@ -205,16 +205,6 @@ def psnr(render, target, mask=None) -> float:
 
 
 # ============================================================================ images
-
-def _resize_nearest(arr: np.ndarray, size) -> np.ndarray:
-    """A per-pixel map (depth, mask) brought to ``size`` = (width, height), nearest neighbour."""
-    import cv2
-
-    arr = np.ascontiguousarray(arr)
-    if (arr.shape[1], arr.shape[0]) == tuple(size):
-        return arr
-    return cv2.resize(arr, tuple(int(x) for x in size), interpolation=cv2.INTER_NEAREST)
-
 
 def training_size(camera: PinholeCamera, config: TrainConfig) -> tuple[int, int]:
     """(width, height) used for training a view with ``camera``."""
@@ -686,7 +676,7 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
             d = np.nan_to_num(np.asarray(d, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
             if d.ndim != 2:
                 raise InputError(v.name, f"depth map must be (H, W), got shape {d.shape}")
-            depth_targets[i] = torch.from_numpy(_resize_nearest(d, (cams[i].width, cams[i].height)))
+            depth_targets[i] = torch.from_numpy(np.ascontiguousarray(resize_nearest(d, cams[i].width, cams[i].height)))
     extent = scene_extent(views)
 
     ckpt = None
@@ -845,7 +835,7 @@ def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, 
         raw.append(psnr(out["rgb_raw"], target))
         matched.append(psnr(out["rgb"], target))
         if masks is not None:
-            m = _resize_nearest(np.asarray(masks[v.name] if isinstance(masks, dict) else masks[i], dtype=np.uint8), (w, h))
+            m = resize_nearest(np.asarray(masks[v.name] if isinstance(masks, dict) else masks[i], dtype=np.uint8), w, h)
             masked.append(psnr(out["rgb_raw"], target, m.astype(bool)))
             fraction.append(float(m.mean()))
     result = {"psnr": float(np.mean(raw)), "psnr_exposure": float(np.mean(matched)),

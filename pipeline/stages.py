@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import resize_nearest
 from .capture import Capture, View, read_capture_json, write_capture_json
 from .config import DEFAULTS
 from .errors import InputError, StageError
@@ -502,17 +503,6 @@ def scr_config(cfg: dict, capture: Capture | None = None) -> dict:
     return s
 
 
-def _resample_to(arr: np.ndarray, height: int, width: int) -> np.ndarray:
-    """A per-cell (or per-pixel) array of any grid brought to ``height x width`` pixels, nearest."""
-    import cv2
-
-    a = np.asarray(arr)
-    if a.shape[:2] == (height, width):
-        return a
-    out = cv2.resize(np.ascontiguousarray(a, dtype=np.float32), (width, height), interpolation=cv2.INTER_NEAREST)
-    return out.astype(a.dtype)
-
-
 def novel_view_images(ws: Workspace, use_refined: bool = True):
     """Novel views as SCR inputs: the refined render when present (and ``use_refined``), else the
     Gaussian render (sRGB)."""
@@ -573,8 +563,8 @@ def _train_job(ws: Workspace, cfg: dict, reporter) -> dict:
             if mask.shape != (H // CELL_SIZE, W // CELL_SIZE) and mask.shape != (H, W):
                 # SCR worked at another size than the render: per-pixel layers, errors in the
                 # EXR's own pixels
-                error = _resample_to(error, H, W) * (H / float(work_height))
-                mask, coords = _resample_to(mask, H, W), _resample_to(coords, H, W)
+                error = resize_nearest(error, W, H) * (H / float(work_height))
+                mask, coords = resize_nearest(mask, W, H), resize_nearest(coords, W, H)
             add_layers(exr, stage="train", poi=mask, reproj_error=error, scene_coords=coords)
             layers = read_view_exr(exr).layers
             beauty = layers["Beauty"][..., :3]
