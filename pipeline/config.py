@@ -124,10 +124,16 @@ def build_config(config_file=None, overrides: list[str] | None = None, extra: di
         cfg = deep_merge(cfg, extra)
     for item in overrides or []:
         keys, value = parse_override(item)
+        if len(keys) < 2:
+            raise ValueError(f"--set {item}: expects section.key=value")
+        if keys[0] not in cfg:
+            raise ValueError(f"--set {item}: unknown section {keys[0]!r} (known: {', '.join(DEFAULTS)})")
         node = cfg
-        for k in keys[:-1]:
-            if k not in node or not isinstance(node[k], dict):
-                raise ValueError(f"--set {item}: unknown section {k!r}")
+        for depth, k in enumerate(keys[:-1]):
+            if depth > 0 and k not in node:
+                node[k] = {}  # a sub-table the defaults leave out, e.g. scr.buffer
+            if not isinstance(node[k], dict):
+                raise ValueError(f"--set {item}: {k!r} is a value, not a section")
             node = node[k]
         node[keys[-1]] = value
     return cfg

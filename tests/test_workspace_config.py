@@ -80,3 +80,14 @@ def test_config_errors_name_the_file(tmp_path):
         build_config(unk)
     with pytest.raises(ValueError, match="unknown section"):
         build_config(overrides=["nosuch.key=1"])
+    with pytest.raises(ValueError, match="is a value, not a section"):
+        build_config(overrides=["scr.iterations.x=1"])
+    with pytest.raises(ValueError, match="expects section.key"):
+        build_config(overrides=["scr=1"])
+
+
+def test_override_reaches_a_sub_table_the_defaults_leave_out():
+    # scr.buffer is not spelled in DEFAULTS; --set scr.buffer.image_height=240 must still land
+    cfg = build_config(overrides=["scr.buffer.image_height=240", "scr.buffer.samples_per_image=512"])
+    assert cfg["scr"]["buffer"] == {"image_height": 240, "samples_per_image": 512}
+    assert cfg["scr"]["iterations"] == DEFAULTS["scr"]["iterations"]
