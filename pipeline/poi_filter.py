@@ -8,6 +8,10 @@ entries are never filtered. Modes (``MODES``):
 * ``base``: novel entries never train;  * ``poa``: all novel entries train, no filter;
 * ``por``: a random subset of novel entries of a given count trains (the count PoI kept);
 * ``poi``: the progressive filter above.
+
+``hold_until_gate`` (poi): novel entries stay out of training until the gate opens, so the gate
+first judges them with a head trained on mapping pixels only (the paper trains every novel pixel
+from the start; docs/scr.md has both measured).
 """
 from __future__ import annotations
 
@@ -21,10 +25,11 @@ MODES = ("base", "poa", "por", "poi")
 
 class PoIFilter:
     def __init__(self, is_novel: torch.Tensor, mode: str = "poi", tau_r: float = 10.0, warmup: int = 0,
-                 por_count: int | None = None, seed: int = 0):
+                 por_count: int | None = None, seed: int = 0, hold_until_gate: bool = False):
         if mode not in MODES:
             raise InputError("mode", f"unknown mode {mode!r}; choose one of {MODES}")
         self.mode, self.tau_r, self.warmup = mode, float(tau_r), int(warmup)
+        self.hold_until_gate = bool(hold_until_gate) and mode == "poi"
         self.is_novel = is_novel.bool()
         n_novel = int(self.is_novel.sum())
         if mode != "base" and n_novel == 0:
@@ -43,13 +48,18 @@ class PoIFilter:
             g = torch.Generator().manual_seed(seed + 7919)
             drop = novel_idx[torch.randperm(n_novel, generator=g)[count:]]
             self.active[drop] = False
-        self._indices = None
+        self._indices = self._held = None
 
     @property
     def filtering(self) -> bool:
         return self.mode == "poi"
 
-    def active_indices(self) -> torch.Tensor:
+    def active_indices(self, iteration: int | None = None) -> torch.Tensor:
+        """Buffer indices that train at ``iteration`` (None: the set itself, held entries included)."""
+        if self.hold_until_gate and iteration is not None and iteration < self.warmup:
+            if self._held is None:
+                self._held = torch.nonzero(self.active & ~self.is_novel).flatten()
+            return self._held
         if self._indices is None:
             self._indices = torch.nonzero(self.active).flatten()
         return self._indices
@@ -94,7 +104,7 @@ class PoIFilter:
         self.active = state["active"].clone()
         self.rejected_at = state["rejected_at"].clone()
         self.warmup = int(state.get("warmup", self.warmup))
-        self._indices = None
+        self._indices = self._held = None
 
     def kept_pixels(self, buffer, only_kept: bool = True) -> dict:
         """Per novel view index: ``(k, 2)`` int array of kept cells ``(row, col)`` (with

@@ -52,6 +52,9 @@ class SCRConfig:
     # the latest (and says so) when the mapping error never gets there.
     warmup_fraction: float = 0.3
     gate_latest_fraction: float = 0.8
+    # poi: True keeps novel pixels out of training until the gate opens (they are first judged by a
+    # head trained on mapping pixels only); False, the paper's way, trains them from the start
+    hold_novel_until_gate: bool = False
     por_count: int | None = None
     seed: int = 0
     autocast: bool = True
@@ -175,7 +178,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     earliest = int(cfg.warmup_fraction * cfg.iterations)
     latest = max(earliest, int(cfg.gate_latest_fraction * cfg.iterations))
     # the gate's opening iteration is decided during training (filt.warmup = "not yet" until then)
-    filt = PoIFilter(buffer.is_novel, cfg.mode, cfg.tau_r, cfg.iterations + 1, cfg.por_count, cfg.seed)
+    filt = PoIFilter(buffer.is_novel, cfg.mode, cfg.tau_r, cfg.iterations + 1, cfg.por_count, cfg.seed,
+                     hold_until_gate=cfg.hold_novel_until_gate)
     mapping_median = float("inf")  # running average of the batches' median mapping error (px)
     head = SCRHead(buffer.features.shape[1], cfg.head_width, cfg.head_blocks, buffer.mean).to(device)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_max / 25, weight_decay=cfg.weight_decay)
@@ -216,7 +220,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
             reporter.log(f"cancelled at iteration {it}; checkpoint saved")
             return SCRResult("cancelled", head, it, history, filt.novel_total, filt.novel_kept,
                              buffer_size=len(buffer), seconds=time.time() - t0)
-        active = filt.active_indices()
+        active = filt.active_indices(it)
         batch = active[torch.randint(len(active), (cfg.batch_size,), generator=gen)]
         mine = batch[rank * share:(rank + 1) * share]
         fr = frames[mine]

@@ -84,6 +84,24 @@ def test_observer_sees_every_batch_with_mapping_and_novel_errors(tiny_scene):
     assert torch.isfinite(e[v]).all() and float(e[v].min()) >= 0
 
 
+def test_held_novel_pixels_wait_for_the_gate(tiny_scene):
+    """scr.hold_novel_until_gate: no novel entry trains before the gate opens; from then on they
+    do, and the gate judges them (the default trains them from the first iteration)."""
+    mapping, novel = tiny_scene
+    seen = {}
+    cfg = dict(TINY, mode="poi", iterations=20, warmup_fraction=0.25, tau_r=1e6, hold_novel_until_gate=True)
+    res = train_scr(cfg, mapping, novel, observer=lambda it, e, v, n: seen.__setitem__(it, int(n.sum())))
+    gate = res.gate_opened_at
+    assert gate is not None and gate >= 5  # tau_r so large the gate opens at the earliest iteration
+    assert all(seen[it] == 0 for it in range(gate + 1))
+    assert all(seen[it] > 0 for it in range(gate + 1, 20))
+    assert 0 < res.poi_kept <= res.novel_total  # only invalid predictions fail a 1e6 px gate
+    plain = {}
+    train_scr(dict(cfg, hold_novel_until_gate=False), mapping, novel,
+              observer=lambda it, e, v, n: plain.__setitem__(it, int(n.sum())))
+    assert plain[0] > 0
+
+
 def test_bad_config_and_missing_novel_views(tiny_scene):
     mapping, _ = tiny_scene
     with pytest.raises(InputError, match="unknown settings.*head_depth"):
