@@ -54,9 +54,9 @@ class PoIFilter:
     def filtering(self) -> bool:
         return self.mode == "poi"
 
-    def active_indices(self, iteration: int | None = None) -> torch.Tensor:
-        """Buffer indices that train at ``iteration`` (None: the set itself, held entries included)."""
-        if self.hold_until_gate and iteration is not None and iteration < self.warmup:
+    def active_indices(self, iteration: int) -> torch.Tensor:
+        """Buffer indices that train at ``iteration``."""
+        if self.hold_until_gate and iteration < self.warmup:
             if self._held is None:
                 self._held = torch.nonzero(self.active & ~self.is_novel).flatten()
             return self._held
