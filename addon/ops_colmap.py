@@ -7,8 +7,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, PointerProperty, StringProperty
 
-from ..pipeline import blender_capture
-from ..pipeline.errors import PoIError
+from ..pipeline.blender import capture as blender_capture
+from ..pipeline.core.errors import PoIError
 
 UP_AXIS_ITEMS = [
     ("NONE", "Keep COLMAP World", "Use COLMAP's coordinates as Blender's world"),

@@ -1,7 +1,7 @@
 """UI for the layered view EXRs: open a novel camera's EXR in the compositor, print its summary.
 
 A novel camera object carries its EXR in the custom property ``poi_exr_path``. The work is done by
-``pipeline.blender_compositor.open_exr_in_compositor`` and ``summarise_exr`` (``exr_io.inspect_exr``,
+``pipeline.blender.compositor.open_exr_in_compositor`` and ``summarise_exr`` (``exr_io.inspect_exr``,
 through the job Python when Blender's own Python lacks the OpenEXR module).
 """
 from __future__ import annotations
@@ -9,8 +9,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, PointerProperty, StringProperty
 
-from ..pipeline import blender_compositor
-from ..pipeline.errors import PoIError
+from ..pipeline.blender import compositor as blender_compositor
+from ..pipeline.core.errors import PoIError
 from .preferences import get_preferences
 
 EXR_PATH_PROPERTY = "poi_exr_path"

@@ -1,6 +1,6 @@
 """UI for Gaussian models: import a 3DGS ``.ply``, preview the Gaussians through the scene camera.
 
-The work is done by ``pipeline.blender_gaussians`` (``import_gaussians``,
+The work is done by ``pipeline.blender.gaussians`` (``import_gaussians``,
 ``preview_through_camera``); the preview renders in a background job process.
 """
 from __future__ import annotations
@@ -8,8 +8,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import StringProperty
 
-from ..pipeline import blender_gaussians
-from ..pipeline.errors import PoIError
+from ..pipeline.blender import gaussians as blender_gaussians
+from ..pipeline.core.errors import PoIError
 from .preferences import get_preferences
 
 try:

@@ -2,7 +2,7 @@
 coverage; export as a COLMAP model. Settings live in ``scene.poi_novel_views``.
 
 Neighbourhood sampling is numpy-only and runs in the operator; Fisher sampling needs torch and runs
-as a background job (``pipeline.blender_jobs``), whose result loader fills the collection.
+as a background job (``pipeline.blender.jobs``), whose result loader fills the collection.
 """
 from __future__ import annotations
 
@@ -13,16 +13,16 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from ..pipeline.config import DEFAULTS
-from ..pipeline.errors import PoIError
+from ..pipeline.core.config import DEFAULTS
+from ..pipeline.core.errors import PoIError
 from .preferences import get_preferences
 
-FISHER_JOB_KIND = "fisher_views"  # pipeline.blender_novel_views.FISHER_JOB_KIND
+FISHER_JOB_KIND = "fisher_views"  # pipeline.blender.novel_views.FISHER_JOB_KIND
 
 
 def _bnv():
     """The Blender adapter, imported on use: it needs numpy, which Blender 3.4's system Python may lack."""
-    from ..pipeline import blender_novel_views
+    from ..pipeline.blender import novel_views as blender_novel_views
 
     return blender_novel_views
 
@@ -64,7 +64,7 @@ class PoINovelViews(bpy.types.PropertyGroup):
     model_path: StringProperty(name="Gaussian Model", description="Fisher: trained 3DGS .ply", subtype="FILE_PATH")
     jobs_dir: StringProperty(name="Jobs Folder", subtype="DIR_PATH", default="//poi_jobs")
     export_dir: StringProperty(name="Export Folder", subtype="DIR_PATH", default="//novel_colmap")
-    # Job state, written by pipeline.blender_jobs
+    # Job state, written by pipeline.blender.jobs
     kind: StringProperty(name="Job Kind", default="")
     workdir: StringProperty(name="Job Folder", subtype="DIR_PATH", default="")
     pid: IntProperty(name="Process", default=0)
@@ -80,7 +80,7 @@ class PoINovelViews(bpy.types.PropertyGroup):
     results_loaded: BoolProperty(name="Results Loaded", default=False)
 
     def sampling_settings(self):
-        from ..pipeline.novel_views import SamplingSettings
+        from ..pipeline.views.sampling import SamplingSettings
 
         box = (tuple(self.box_min), tuple(self.box_max)) if self.use_box else (None, None)
         return SamplingSettings(strategy=self.strategy, count=self.count, seed=self.seed, neighbours=self.neighbours,
@@ -326,7 +326,7 @@ def _load_fisher_result(scene, slot, status):
 
 
 def register_extra():
-    from ..pipeline import blender_jobs
+    from ..pipeline.blender import jobs as blender_jobs
 
     bpy.types.Scene.poi_novel_views = PointerProperty(type=PoINovelViews)
     blender_jobs.register_slot(_slot)
@@ -335,7 +335,7 @@ def register_extra():
 
 
 def unregister_extra():
-    from ..pipeline import blender_jobs
+    from ..pipeline.blender import jobs as blender_jobs
 
     blender_jobs.unregister()
     blender_jobs.unregister_result_loader(FISHER_JOB_KIND)

@@ -1,7 +1,7 @@
 """Refine UI: which diffusion refiner renders go through, its weights, its licence, and a check.
 
 Settings live in ``scene.poi_refine``; the pipeline run reads them through :func:`refine_settings`
-(the render job calls ``pipeline.refine.get_refiner`` with them). Downloads happen only when the
+(the render job calls ``pipeline.views.refine.get_refiner`` with them). Downloads happen only when the
 add-on preference allows them *and* Blender's online access is on.
 """
 from __future__ import annotations
@@ -11,8 +11,8 @@ import textwrap
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
 
-from ..pipeline import refine
-from ..pipeline.errors import PoIError, StageError
+from ..pipeline.views import refine
+from ..pipeline.core.errors import PoIError, StageError
 from .preferences import get_preferences
 
 

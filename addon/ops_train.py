@@ -1,7 +1,7 @@
 """Train UI: SCR training settings, Train / Cancel / Resume buttons, progress of the background job.
 
-The job runs in a separate process (``pipeline.job``); its state lives in ``scene.poi_train`` and
-is kept up to date by ``pipeline.blender_jobs`` (timer poll, reattach when a .blend is opened).
+The job runs in a separate process (``pipeline.runner.job``); its state lives in ``scene.poi_train`` and
+is kept up to date by ``pipeline.blender.jobs`` (timer poll, reattach when a .blend is opened).
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import time
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-from ..pipeline import blender_jobs
-from ..pipeline.config import DEFAULTS
-from ..pipeline.errors import PoIError
+from ..pipeline.blender import jobs as blender_jobs
+from ..pipeline.core.config import DEFAULTS
+from ..pipeline.core.errors import PoIError
 from .preferences import get_preferences
 
 MODES = [
@@ -49,7 +49,7 @@ class PoITrainJob(bpy.types.PropertyGroup):
     iterations: IntProperty(name="Iterations", min=1, default=DEFAULTS["scr"]["iterations"],
                             description="SCR training iterations (the pipeline's default, scr.iterations)")
     seed: IntProperty(name="Seed", min=0, default=0)
-    # Job state, written by pipeline.blender_jobs
+    # Job state, written by pipeline.blender.jobs
     kind: StringProperty(name="Job Kind", default="")
     workdir: StringProperty(name="Job Folder", subtype="DIR_PATH", default="")
     pid: IntProperty(name="Process", default=0)
@@ -92,7 +92,7 @@ class POI_OT_train_start(bpy.types.Operator):
         return self._run_kind(context)
 
     def _run_pipeline(self, context):
-        from ..pipeline import blender_pipeline
+        from ..pipeline.blender import pipeline_job as blender_pipeline
 
         settings = context.scene.poi_train
         block = None if self.wait == "AUTO" else self.wait == "WAIT"
@@ -243,7 +243,7 @@ def register_extra():
     blender_jobs.register_slot(_slot)
     blender_jobs.register()
     try:  # the pipeline's result loader needs numpy, which Blender 3.4's Python may lack
-        from ..pipeline import blender_pipeline
+        from ..pipeline.blender import pipeline_job as blender_pipeline
 
         blender_pipeline.register()
     except ImportError:

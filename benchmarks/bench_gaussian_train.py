@@ -1,7 +1,7 @@
 """Quality and time of the 3DGS trainer: PSNR on held-out views of two scenes.
 
 * ``synthetic``: the demo room rendered by Blender (Cycles) from known cameras
-  (:mod:`pipeline.synthetic_scene`); trained on the mapping views, evaluated on the query views
+  (:mod:`pipeline.blender.demo_room`); trained on the mapping views, evaluated on the query views
   (other positions and headings), initialised from its depth-derived sparse points.
 * ``redkitchen``: 7-Scenes redkitchen (shared data), a subset of frames at reduced resolution;
   every ``--holdout``-th frame of the subset is held out. No sparse points exist: the start is
@@ -28,8 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline import gaussian_train as gt  # noqa: E402
-from pipeline.capture import Capture  # noqa: E402
+from pipeline.gaussians import train as gt  # noqa: E402
+from pipeline.core.capture import Capture  # noqa: E402
 
 
 def shared_data() -> Path:
@@ -37,7 +37,7 @@ def shared_data() -> Path:
 
 
 def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_query: int, n_mapping_up: int = 0):
-    from pipeline.synthetic_scene import SyntheticCaptureConfig, read_capture_json, render_synthetic_capture
+    from pipeline.blender.demo_room import SyntheticCaptureConfig, read_capture_json, render_synthetic_capture
 
     marker = folder / "capture.json"
     if marker.exists():
@@ -50,7 +50,7 @@ def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_q
 def redkitchen_capture(frames, n_points: int, seed: int = 0) -> Capture:
     """7-Scenes views plus points back-projected from their (unregistered, approximate) depth
     (the same start as the pipeline's capture stage)."""
-    from pipeline.datasets import load_7scenes, points_from_7scenes_depth
+    from pipeline.io.datasets import load_7scenes, points_from_7scenes_depth
 
     cap = load_7scenes(shared_data() / "redkitchen", frames=frames)
     points_from_7scenes_depth(cap, cap.views, n_points, seed)
@@ -59,14 +59,14 @@ def redkitchen_capture(frames, n_points: int, seed: int = 0) -> Capture:
 
 def covisible_masks(capture: Capture, test_views, train_views) -> dict:
     """Per held-out view: the pixels whose surface some training view sees (exact depth, demo room)."""
-    from pipeline.synthetic_scene import covisible_mask, load_depth
+    from pipeline.core.depth import covisible_mask, load_depth
 
     train_depths = [load_depth(capture, v) for v in train_views]
     return {v.name: covisible_mask(v, load_depth(capture, v), train_views, train_depths) for v in test_views}
 
 
 def run(name: str, capture: Capture, train_views, test_views, cfg: gt.TrainConfig, depths=None, masks=None) -> dict:
-    from pipeline.datasets import load_rgb
+    from pipeline.io.datasets import load_rgb
 
     t0 = time.perf_counter()
     model, exposure, stats = gt.train_gaussians(capture, cfg, views=train_views, depths=depths)

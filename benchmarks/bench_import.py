@@ -51,7 +51,9 @@ def main():
     args = ap.parse_args()
     import bpy
 
-    from pipeline import blender_capture, colmap_io
+    from pipeline.blender import capture as blender_capture
+
+    from pipeline.io import colmap as colmap_io
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

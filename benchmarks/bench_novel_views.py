@@ -19,10 +19,10 @@ def main():
     import torch
 
     from conftest import shared_data_dir
-    from pipeline.fisher import select_next_best_views, view_fisher
-    from pipeline.gaussian_render import render
-    from pipeline.gaussians import GaussianModel
-    from pipeline.novel_views import SamplingSettings, sample_novel_views
+    from pipeline.views.fisher import select_next_best_views, view_fisher
+    from pipeline.gaussians.render import render
+    from pipeline.gaussians.model import GaussianModel
+    from pipeline.views.sampling import SamplingSettings, sample_novel_views
     from test_novel_views import kitchen_capture
 
     torch.set_num_threads(2)

@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline import stages  # noqa: E402
-from pipeline.scr_train import train_scr  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
+from pipeline.scr.train import train_scr  # noqa: E402
+from pipeline.runner.workspace import Workspace  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -20,7 +20,7 @@ def make_scene(n: int, seed: int = 0, size: float = 1.0):
     import numpy as np
     import torch
 
-    from pipeline.gaussians import GaussianModel
+    from pipeline.gaussians.model import GaussianModel
 
     rng = np.random.default_rng(seed)
     xyz = np.stack([rng.uniform(-2.5, 2.5, n), rng.uniform(-1.8, 1.8, n), rng.uniform(2.0, 6.0, n)], axis=1)
@@ -56,9 +56,9 @@ def main() -> int:
 
     torch.set_num_threads(a.threads)
     numba.set_num_threads(min(a.threads, numba.config.NUMBA_NUM_THREADS))
-    from pipeline import render_cpu
-    from pipeline.camera import PinholeCamera
-    from pipeline.gaussian_render import render
+    from pipeline.gaussians import render_cpu
+    from pipeline.core.camera import PinholeCamera
+    from pipeline.gaussians.render import render
 
     cam = PinholeCamera(a.width, a.height, 525.0 * a.width / 640, 525.0 * a.width / 640, a.width / 2, a.height / 2)
     R, t = np.eye(3), np.zeros(3)

@@ -19,17 +19,17 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from pipeline.datasets import load_7scenes, split_every  # noqa: E402
-from pipeline.encoder import load_encoder  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.localize import localize  # noqa: E402
-from pipeline.scr_train import SCRConfig, train_scr  # noqa: E402
+from pipeline.io.datasets import load_7scenes, split_every  # noqa: E402
+from pipeline.scr.encoder import load_encoder  # noqa: E402
+from pipeline.scr.evaluate import evaluate  # noqa: E402
+from pipeline.scr.localize import localize  # noqa: E402
+from pipeline.scr.train import SCRConfig, train_scr  # noqa: E402
 
 
 def time_heads(threads: int, batch: int = 5120, steps: int = 10) -> None:
     """Training-step time of head sizes (forward + backward + AdamW) in bf16 autocast and fp32."""
-    from pipeline.scr_head import SCRHead
-    from pipeline.scr_loss import ace_loss
+    from pipeline.scr.head import SCRHead
+    from pipeline.scr.loss import ace_loss
 
     torch.set_num_threads(threads)
     x = torch.randn(batch, 64)

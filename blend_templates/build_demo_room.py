@@ -11,7 +11,7 @@ sys.path.insert(0, ROOT)
 
 import bpy  # noqa: E402
 
-from pipeline.synthetic_scene import DEMO_ROOM_BLEND, build_room  # noqa: E402
+from pipeline.blender.demo_room import DEMO_ROOM_BLEND, build_room  # noqa: E402
 
 
 def main(path=DEMO_ROOM_BLEND):

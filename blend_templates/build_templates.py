@@ -1,7 +1,7 @@
 """Build the compositor template ``blend_templates/poi_inspect.blend`` from code.
 
 It holds one node group, "PoI Inspect" (beauty with rejected pixels overlaid, depth view,
-reprojection-error heat map), built by ``pipeline.blender_compositor.build_inspect_group``; the
+reprojection-error heat map), built by ``pipeline.blender.compositor.build_inspect_group``; the
 add-on appends it on demand ("Open in Compositor"). Rebuild after changing that function; the
 test ``tests/test_blend_templates.py`` fails while the committed file differs from the code.
 
@@ -22,7 +22,7 @@ if str(ROOT) not in sys.path:
 
 import bpy  # noqa: E402
 
-from pipeline.blender_compositor import TEMPLATE_PATH, save_template  # noqa: E402
+from pipeline.blender.compositor import TEMPLATE_PATH, save_template  # noqa: E402
 
 
 def main(argv: list[str]) -> int:

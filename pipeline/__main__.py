@@ -1,6 +1,6 @@
 """``python -m pipeline <command>``: the same as ``pipeline/run.py``."""
 import sys
 
-from .cli import main
+from .runner.cli import main
 
 sys.exit(main())

@@ -4,7 +4,7 @@
     python pipeline/run.py <command> [options]      (with the bpy module installed)
     python -m pipeline.run <command> [options]
 
-See ``pipeline/cli.py`` for the commands, or run with ``--help``.
+See ``pipeline/runner/cli.py`` for the commands, or run with ``--help``.
 """
 import os
 import sys
@@ -27,7 +27,7 @@ def _bootstrap():
 if __name__ == "__main__" or __package__ in (None, ""):
     if not __package__:
         _bootstrap()
-    from pipeline.cli import main
+    from pipeline.runner.cli import main
 
     code = main()
     if "bpy" in sys.modules and getattr(sys.modules["bpy"].app, "background", False) and "--" in sys.argv:

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from pipeline.ablation import paired_differences, paired_markdown, student_t_two_sided_p
+from pipeline.runner.ablation import paired_differences, paired_markdown, student_t_two_sided_p
 
 
 @pytest.mark.parametrize("t, df", [(12.706, 1), (4.303, 2), (2.776, 4), (2.228, 10), (2.042, 30)])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import blender_compositor as bc
+from pipeline.blender import compositor as bc
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "blend_templates" / "build_templates.py"
@@ -63,7 +63,7 @@ def test_template_opens_in_bpy_and_is_small(fresh_bpy):
 
 
 def test_load_inspect_group_reports_a_missing_template(fresh_bpy, tmp_path):
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     with pytest.raises(InputError, match="compositor template not found") as exc:
         bc.load_inspect_group(tmp_path / "nowhere.blend")

@@ -1,4 +1,4 @@
-"""COLMAP import/export in the real bpy module (pipeline/blender_capture.py).
+"""COLMAP import/export in the real bpy module (pipeline/blender/capture.py).
 
 Projection checks use Blender's own bpy_extras.object_utils.world_to_camera_view and
 Object.calc_matrix_camera against pycolmap's projection of the same points.
@@ -15,9 +15,11 @@ bpy = pytest.importorskip("bpy")
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Matrix, Vector  # noqa: E402
 
-from pipeline import blender_capture, colmap_io  # noqa: E402
-from pipeline.camera import pinhole_from_blender_params, pose_from_blender_matrix  # noqa: E402
-from pipeline.errors import InputError  # noqa: E402
+from pipeline import colmap_io  # noqa: E402
+
+from pipeline.blender import capture as blender_capture
+from pipeline.core.camera import pinhole_from_blender_params, pose_from_blender_matrix  # noqa: E402
+from pipeline.core.errors import InputError  # noqa: E402
 from test_colmap_io import STANDARD, make_model  # noqa: E402
 
 # Blender keeps object matrices and lens/shift in float32: the bound reached on maupertuis
@@ -150,7 +152,7 @@ def test_regression_portrait_uses_sensor_width(fresh_bpy, tmp_path):
     rec = pycolmap.Reconstruction(str(tmp_path / "m"))
     img = rec.images[obj["colmap_image_id"]]
     X = np.array([rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()])
-    from pipeline.camera import project_points
+    from pipeline.core.camera import project_points
 
     R, t = pose_from_blender_matrix(np.array(obj.matrix_world))
     expected, _ = project_points(auto, R, t, X)

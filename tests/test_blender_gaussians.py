@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose
-from pipeline.errors import InputError, StageError
-from pipeline.gaussian_render import render
-from pipeline.gaussians import GaussianArrays, read_ply, sh_dc_to_rgb, write_ply_arrays
+from pipeline.core.camera import PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose
+from pipeline.core.errors import InputError, StageError
+from pipeline.gaussians.render import render
+from pipeline.gaussians.model import GaussianArrays, read_ply, sh_dc_to_rgb, write_ply_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,7 +54,7 @@ POSE = look_at_pose(np.array([0.5, -2.2, 0.6]), np.zeros(3))
 
 
 def test_import_creates_point_cloud_with_splat_attributes(fresh_bpy, tmp_path):
-    from pipeline.blender_gaussians import COLOR_ATTRIBUTE, arrays_from_object, import_gaussians
+    from pipeline.blender.gaussians import COLOR_ATTRIBUTE, arrays_from_object, import_gaussians
 
     bpy = fresh_bpy
     g = scene_arrays(degree=2)
@@ -89,7 +89,7 @@ def test_import_creates_point_cloud_with_splat_attributes(fresh_bpy, tmp_path):
 
 
 def test_bad_file_creates_nothing(fresh_bpy, tmp_path):
-    from pipeline.blender_gaussians import import_gaussians
+    from pipeline.blender.gaussians import import_gaussians
 
     bpy = fresh_bpy
     path = write_ply_arrays(tmp_path / "cut.ply", scene_arrays())
@@ -101,7 +101,7 @@ def test_bad_file_creates_nothing(fresh_bpy, tmp_path):
 
 
 def test_camera_read_back_from_blender(fresh_bpy):
-    from pipeline.blender_gaussians import camera_from_blender
+    from pipeline.blender.gaussians import camera_from_blender
 
     bpy = fresh_bpy
     obj = add_camera(bpy, CAM, *POSE)
@@ -113,7 +113,7 @@ def test_camera_read_back_from_blender(fresh_bpy):
 
 
 def test_preview_through_camera_renders_in_subprocess_and_shows_image(fresh_bpy, tmp_path):
-    from pipeline.blender_gaussians import PREVIEW_IMAGE_NAME, PreviewJob, import_gaussians, preview_through_camera
+    from pipeline.blender.gaussians import PREVIEW_IMAGE_NAME, PreviewJob, import_gaussians, preview_through_camera
 
     bpy = fresh_bpy
     path = write_ply_arrays(tmp_path / "splats.ply", scene_arrays())
@@ -143,7 +143,7 @@ def test_preview_through_camera_renders_in_subprocess_and_shows_image(fresh_bpy,
 
 
 def test_job_python_setting_is_checked(monkeypatch, tmp_path):
-    from pipeline.blender_gaussians import job_python
+    from pipeline.blender.gaussians import job_python
 
     monkeypatch.setenv("POI_PYTHON", str(tmp_path / "no_python"))
     with pytest.raises(StageError, match="no_python.*not an executable"):

@@ -41,7 +41,7 @@ def extension(tmp_path_factory):
     repo = prefs.extensions.repos.new(name=REPO_MODULE, module=REPO_MODULE, custom_directory=str(repo_dir), source="USER")
     module = addon_utils.enable(ADDON, default_set=True, handle_error=None)
     assert module is not None and hasattr(bpy.types.Scene, "poi_train")
-    yield importlib.import_module(f"{ADDON}.pipeline.blender_jobs")
+    yield importlib.import_module(f"{ADDON}.pipeline.blender.jobs")
     addon_utils.disable(ADDON, default_set=True)
     prefs.extensions.repos.remove(repo)
 

@@ -2,8 +2,8 @@
 stepping, coverage attribute, COLMAP export read back by pycolmap, bad input leaves the scene as it was.
 
 The scene is built by the real COLMAP path: the 7-Scenes redkitchen poses and a sparse point cloud
-back-projected from its depth frames, written as a COLMAP model (pipeline.colmap_io) and imported
-with pipeline.blender_capture (mapping cameras ``poi_role = "colmap_camera"``, point cloud
+back-projected from its depth frames, written as a COLMAP model (pipeline.io.colmap) and imported
+with pipeline.blender.capture (mapping cameras ``poi_role = "colmap_camera"``, point cloud
 ``"colmap_points"`` with its ``observations`` attribute).
 """
 from __future__ import annotations
@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import blender_novel_views as bnv
-from pipeline.camera import rotation_angle_deg
-from pipeline.errors import InputError
-from pipeline.novel_views import SamplingSettings, sample_novel_views
+from pipeline.blender import novel_views as bnv
+from pipeline.core.camera import rotation_angle_deg
+from pipeline.core.errors import InputError
+from pipeline.views.sampling import SamplingSettings, sample_novel_views
 
 from test_novel_views import kitchen_capture  # tests/ is on sys.path (pytest rootdir conftest)
 
@@ -29,8 +29,8 @@ def kitchen(redkitchen):
 
 def build_scene(bpy, capture, folder):
     """Write the capture as a COLMAP model and import it the way the add-on does."""
-    from pipeline.blender_capture import import_colmap_model
-    from pipeline.colmap_io import write_model
+    from pipeline.blender.capture import import_colmap_model
+    from pipeline.io.colmap import write_model
 
     write_model(capture, folder / "model", binary=True)
     scene = bpy.context.scene
@@ -301,7 +301,7 @@ def test_panel_operators_under_blender_3_4(tmp_path):
         "import poi_filter\npoi_filter.register()\n"
         "s = bpy.context.scene\n"
         "try:\n    bpy.ops.poi.novel_sample()\nexcept RuntimeError as e:\n    print('ERR', e)\n"
-        "from poi_filter.pipeline.camera import look_at_pose, blender_matrix_from_pose\n"
+        "from poi_filter.pipeline.core.camera import look_at_pose, blender_matrix_from_pose\n"
         "from mathutils import Matrix\n"
         "for i in range(3):\n"
         "    cam = bpy.data.objects.new(f'm{i}', bpy.data.cameras.new(f'm{i}')); cam['poi_role'] = 'mapping'\n"
@@ -321,8 +321,8 @@ def test_stepping_shows_the_gaussian_render_through_the_novel_camera(scene, tmp_
     """With a Gaussian object in the scene, the preview renders it (real subprocess) at the camera's size."""
     import torch
 
-    from pipeline.blender_gaussians import import_gaussians
-    from pipeline.gaussians import GaussianModel, write_ply
+    from pipeline.blender.gaussians import import_gaussians
+    from pipeline.gaussians.model import GaussianModel, write_ply
 
     assert bnv.preview_gaussian_render(scene, bnv.mapping_camera_objects(scene)[0]) is None  # no Gaussians yet
     pts = bnv.scene_capture(scene).points[::40]

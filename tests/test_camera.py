@@ -1,4 +1,4 @@
-"""Pins the camera formulas of pipeline/camera.py (conventions.md), against Blender itself where
+"""Pins the camera formulas of pipeline/core/camera.py (conventions.md), against Blender itself where
 Blender is the reference."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.camera import (
+from pipeline.core.camera import (
     BlenderCameraParams,
     PinholeCamera,
     alignment_from_up,

@@ -1,4 +1,4 @@
-"""COLMAP model reading, validation and writing (pipeline/colmap_io.py) on real pycolmap files."""
+"""COLMAP model reading, validation and writing (pipeline/io/colmap.py) on real pycolmap files."""
 from __future__ import annotations
 
 import os
@@ -8,9 +8,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipeline import colmap_io
-from pipeline.camera import PinholeCamera, look_at_pose, project_points
-from pipeline.errors import InputError
+from pipeline.io import colmap as colmap_io
+from pipeline.core.camera import PinholeCamera, look_at_pose, project_points
+from pipeline.core.errors import InputError
 
 
 def make_model(folder, cameras, images_per_camera=3, n_points=60, binary=True, seed=0, layout=4):

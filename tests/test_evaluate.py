@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.camera import look_at_pose
-from pipeline.capture import View
-from pipeline.camera import PinholeCamera
-from pipeline.evaluate import evaluate, pose_error, summarize
-from pipeline.localize import PoseEstimate
+from pipeline.core.camera import look_at_pose
+from pipeline.core.capture import View
+from pipeline.core.camera import PinholeCamera
+from pipeline.scr.evaluate import evaluate, pose_error, summarize
+from pipeline.scr.localize import PoseEstimate
 
 CAM = PinholeCamera(64, 48, 50.0, 50.0, 32.0, 24.0)
 

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline import blender_compositor as bc
-from pipeline import exr_io
-from pipeline.camera import PinholeCamera, look_at_pose
-from pipeline.errors import InputError
+from pipeline.blender import compositor as bc
+from pipeline.io import exr as exr_io
+from pipeline.core.camera import PinholeCamera, look_at_pose
+from pipeline.core.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 H, W = 14, 21  # not multiples of the 8-pixel training cells

@@ -1,4 +1,4 @@
-"""Layered view EXRs (pipeline.exr_io): layout, round trip, header conventions, add_layers, guards, CLI.
+"""Layered view EXRs (pipeline.io.exr): layout, round trip, header conventions, add_layers, guards, CLI.
 
 Every file is written to disk and read back with the OpenEXR bindings; nothing is mocked.
 """
@@ -16,9 +16,9 @@ import pytest
 from PIL import Image
 
 import pipeline
-from pipeline import exr_io
-from pipeline.camera import PinholeCamera, look_at_pose, pose_from_camera_to_world, project_points
-from pipeline.errors import InputError
+from pipeline.io import exr as exr_io
+from pipeline.core.camera import PinholeCamera, look_at_pose, pose_from_camera_to_world, project_points
+from pipeline.core.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -331,7 +331,7 @@ def test_inspect_command_line_prints_layers_ranges_and_poi_fraction(tmp_path):
                       reproj_error=np.array([[1.5, np.nan], [2.5, 40.0]], np.float32))
     bad = tmp_path / "bad.exr"
     bad.write_bytes(b"\x00" * 10)
-    proc = subprocess.run([sys.executable, "-m", "pipeline.exr_io", "inspect", str(path)],
+    proc = subprocess.run([sys.executable, "-m", "pipeline.io.exr", "inspect", str(path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -341,6 +341,6 @@ def test_inspect_command_line_prints_layers_ranges_and_poi_fraction(tmp_path):
     d = v["depth"]
     assert f"Depth [render]: Z FLOAT {d.min():.6g}..{d.max():.6g}" in out
     assert "Beauty [render]: R HALF" in out
-    proc = subprocess.run([sys.executable, "-m", "pipeline.exr_io", "inspect", str(path), str(bad)],
+    proc = subprocess.run([sys.executable, "-m", "pipeline.io.exr", "inspect", str(path), str(bad)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and str(bad) in proc.stderr and "PoI fraction" in proc.stdout

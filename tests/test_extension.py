@@ -26,7 +26,7 @@ def extension_zip(tmp_path_factory):
 def test_zip_holds_the_extension_and_not_the_environment(extension_zip):
     names = zipfile.ZipFile(extension_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
-    assert "pipeline/colmap_io.py" in names and "addon/ops_colmap.py" in names
+    assert "pipeline/io/colmap.py" in names and "addon/ops_colmap.py" in names
     for unwanted in (".venv/", "tests/", "benchmarks/", ".git/", "__pycache__"):
         assert not any(unwanted in n for n in names), unwanted
 
@@ -78,7 +78,7 @@ def test_install_enable_and_run_operators_in_bpy(extension_zip, tmp_path, mauper
     assert r["import"] == ["FINISHED"] and r["cameras"] == 4 and r["ids"] == [1, 2, 3, 4]
     assert r["export"] == ["FINISHED"] and r["panel"] and r["file_handler"]
     assert "nothing_here: no such COLMAP model folder" in r["bad"]
-    from pipeline.config import DEFAULTS
+    from pipeline.core.config import DEFAULTS
 
     # the Train panel starts from the pipeline's defaults (one code path, one set of defaults)
     assert r["train_defaults"] == [DEFAULTS["scr"]["iterations"], DEFAULTS["gaussians"]["iterations"]]

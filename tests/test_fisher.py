@@ -3,7 +3,7 @@
 Part 1 tests the scoring maths (probe estimate of diag(J^T J), greedy accumulation) with a tiny
 differentiable stand-in renderer defined below: it is NOT the project's renderer, only a smooth
 function of the same four parameter groups, small enough for an exact Jacobian.
-Part 2 uses the real renderer (pipeline.gaussian_render.render) on a constructed scene where half
+Part 2 uses the real renderer (pipeline.gaussians.render.render) on a constructed scene where half
 of the Gaussians are seen by few mapping views.
 """
 from __future__ import annotations
@@ -13,12 +13,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pipeline.camera import PinholeCamera, look_at_pose  # noqa: E402
-from pipeline.capture import Capture, View  # noqa: E402
-from pipeline.errors import StageError  # noqa: E402
-from pipeline.fisher import FISHER_PARAMETERS, information_gain, select_next_best_views, view_fisher  # noqa: E402
-from pipeline.gaussians import GaussianModel  # noqa: E402
-from pipeline.novel_views import frustum_counts  # noqa: E402
+from pipeline.core.camera import PinholeCamera, look_at_pose  # noqa: E402
+from pipeline.core.capture import Capture, View  # noqa: E402
+from pipeline.core.errors import StageError  # noqa: E402
+from pipeline.views.fisher import FISHER_PARAMETERS, information_gain, select_next_best_views, view_fisher  # noqa: E402
+from pipeline.gaussians.model import GaussianModel  # noqa: E402
+from pipeline.views.sampling import frustum_counts  # noqa: E402
 
 torch.set_num_threads(2)
 CAM = PinholeCamera(16, 12, 14.0, 14.0, 8.0, 6.0)
@@ -129,7 +129,7 @@ def test_memory_budget_is_a_clear_error():
 
 # ---------------------------------------------------------------- real renderer
 
-from pipeline.novel_views import SamplingSettings, make_constraints, rendered_geometry, sample_novel_views, sample_poses  # noqa: E402
+from pipeline.views.sampling import SamplingSettings, make_constraints, rendered_geometry, sample_novel_views, sample_poses  # noqa: E402
 
 SMALL = PinholeCamera(40, 30, 36.0, 36.0, 20.0, 15.0)
 A_CENTRE, B_CENTRE = np.array([-2.0, 0.0, 4.0]), np.array([2.0, 0.0, 4.0])
@@ -163,7 +163,7 @@ def looks_at_b(views, model):
 
 def test_fisher_views_look_at_the_rarely_seen_half_more_often_than_random_candidates():
     """Real renderer: FisherRF picks favour the cluster few mapping views see."""
-    from pipeline.gaussian_render import render
+    from pipeline.gaussians.render import render
 
     model = two_cluster_model()
     capture = two_cluster_capture(model)
@@ -182,7 +182,7 @@ def test_fisher_views_look_at_the_rarely_seen_half_more_often_than_random_candid
 
 
 def test_fisher_strategy_end_to_end_obeys_the_rendered_constraints():
-    from pipeline.gaussian_render import render
+    from pipeline.gaussians.render import render
 
     model = two_cluster_model()
     capture = two_cluster_capture(model)
@@ -207,10 +207,10 @@ def test_fisher_job_entry_writes_the_picked_views(tmp_path):
     and a real .ply: reads its input file, writes the picked views atomically, reports progress."""
     import json
 
-    from pipeline.fisher import run_job, write_fisher_job_input
-    from pipeline.gaussians import write_ply
-    from pipeline.job import JobReporter
-    from pipeline.novel_views import views_from_json
+    from pipeline.views.fisher import run_job, write_fisher_job_input
+    from pipeline.gaussians.model import write_ply
+    from pipeline.runner.job import JobReporter
+    from pipeline.views.sampling import views_from_json
 
     model = two_cluster_model(30)
     capture = two_cluster_capture(model)

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import (PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose,
+from pipeline.core.camera import (PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose,
                              matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix)
-from pipeline.errors import StageError
-from pipeline.gaussian_render import choose_backend, render, render_reference
-from pipeline.gaussians import SH_C0, GaussianModel, rgb_to_sh_dc, write_ply
+from pipeline.core.errors import StageError
+from pipeline.gaussians.render import choose_backend, render, render_reference
+from pipeline.gaussians.model import SH_C0, GaussianModel, rgb_to_sh_dc, write_ply
 
 torch.set_num_threads(2)
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -165,8 +165,8 @@ def test_fused_kernels_match_plain_torch_reference():
 
 def test_screen_space_gradient_probe_and_visibility():
     """means2d_probe.grad = dL/d(means2d) of the plain-torch projection (densification statistic)."""
-    from pipeline.gaussian_render import normalise_depth, project_gaussians
-    from pipeline.render_cpu import rasterize
+    from pipeline.gaussians.render import normalise_depth, project_gaussians
+    from pipeline.gaussians.render_cpu import rasterize
 
     model, cam, R, t = random_scene(120, seed=9, image=(64, 48))
     model.means[:10] -= torch.as_tensor(R[2]) * 5.0  # some behind the camera
@@ -290,7 +290,7 @@ def test_job_entry_point_writes_png_and_reports_bad_input(tmp_path):
     model, cam, R, t = random_scene(40, seed=8, image=(32, 24))
     model = model.to(dtype=torch.float32)
     write_ply(tmp_path / "m.ply", model)
-    cmd = [sys.executable, "-m", "pipeline.gaussian_render", "--ply", str(tmp_path / "m.ply"), "--out",
+    cmd = [sys.executable, "-m", "pipeline.gaussians.render", "--ply", str(tmp_path / "m.ply"), "--out",
            str(tmp_path / "p.png"), "--camera", *map(str, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)),
            "--R", *map(repr, R.ravel().tolist()), "--t", *map(repr, t.tolist()), "--backend", "cpu", "--threads", "1"]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import PinholeCamera, look_at_pose
-from pipeline.errors import InputError
-from pipeline.exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
-from pipeline import gaussian_train as gt
+from pipeline.core.camera import PinholeCamera, look_at_pose
+from pipeline.core.errors import InputError
+from pipeline.gaussians.exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
+from pipeline.gaussians import train as gt
 
 torch.set_num_threads(2)
 
@@ -302,7 +302,7 @@ def test_view_space_gradient_fallback_recovers_the_screen_gradient():
 @pytest.fixture(scope="module")
 def tiny_room(tmp_path_factory):
     """The demo room rendered by Blender (Cycles, bpy module) at 64x48 from known cameras."""
-    from pipeline.synthetic_scene import SyntheticCaptureConfig, render_synthetic_capture
+    from pipeline.blender.demo_room import SyntheticCaptureConfig, render_synthetic_capture
 
     out = tmp_path_factory.mktemp("room")
     return render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=16, n_query=4, width=64, height=48,
@@ -310,7 +310,7 @@ def tiny_room(tmp_path_factory):
 
 
 def _images(capture, views):
-    from pipeline.datasets import load_rgb
+    from pipeline.io.datasets import load_rgb
 
     return {v.name: load_rgb(capture.image_path(v)) for v in views}
 
@@ -346,8 +346,8 @@ def test_training_reaches_heldout_psnr_and_learns_exposure_changes(tiny_room, tm
     assert min(after["psnr_exposure"], matched["psnr_exposure"]) > 18.0
     assert max(after["psnr_exposure"] - after["psnr"], matched["psnr_exposure"] - matched["psnr"]) > 2.0
     # the saved INRIA .ply and exposure file reproduce the render
-    from pipeline.gaussians import read_ply, write_ply
-    from pipeline.exposure import load_exposure_model, save_exposure_model
+    from pipeline.gaussians.model import read_ply, write_ply
+    from pipeline.gaussians.exposure import load_exposure_model, save_exposure_model
 
     write_ply(tmp_path / "m.ply", model)
     save_exposure_model(exposure, tmp_path / "e.pt")
@@ -377,8 +377,8 @@ class _StoppingReporter:
 
 
 def test_run_job_cancel_saves_checkpoint_and_resume_matches_an_uninterrupted_run(tiny_room, tmp_path):
-    from pipeline.gaussians import read_ply
-    from pipeline.synthetic_scene import write_capture_json
+    from pipeline.gaussians.model import read_ply
+    from pipeline.core.capture import write_capture_json
 
     write_capture_json(tmp_path / "capture.json", tiny_room)
     for v in tiny_room.views:  # images beside the capture file, as read_capture_json expects
@@ -420,9 +420,9 @@ def test_depth_supervision_improves_heldout_depth(tiny_room, tmp_path):
     """With the demo room's exact depth maps as targets, held-out rendered depth is closer to the
     truth than without (same run otherwise); ``registered_depths`` finds the maps and names a bad
     file."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
     from pipeline.stages import registered_depths
-    from pipeline.synthetic_scene import load_depth
+    from pipeline.core.depth import load_depth
 
     mapping, queries = tiny_room.views_of_kind("mapping"), tiny_room.views_of_kind("query")
     depths = registered_depths(tiny_room, mapping)

@@ -7,8 +7,8 @@ import torch
 
 plyfile = pytest.importorskip("plyfile")  # the reader INRIA's reference code and most tools use
 
-from pipeline.errors import InputError
-from pipeline.gaussians import (GaussianArrays, GaussianModel, nearest_neighbour_distance, ply_property_names,
+from pipeline.core.errors import InputError
+from pipeline.gaussians.model import (GaussianArrays, GaussianModel, nearest_neighbour_distance, ply_property_names,
                                 read_ply, read_ply_arrays, sh_dc_to_rgb, write_ply, write_ply_arrays)
 
 

@@ -1,7 +1,7 @@
 """Background jobs with real subprocesses: progress, cancel + resume, crashes, detached survival, kill -9.
 
 Every job here runs the built-in ``count_test`` kind (sums i*i, checkpoints every step) in a real
-child Python process started through pipeline.job; nothing is mocked.
+child Python process started through pipeline.runner.job; nothing is mocked.
 """
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import job
-from pipeline.errors import InputError, StageError
+from pipeline.runner import job
+from pipeline.core.errors import InputError, StageError
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -48,7 +48,7 @@ def progress_events(workdir):
 
 def start_detached_launcher(workdir, params):
     """A launcher process in its own session that starts a job, prints its pid and waits to be killed."""
-    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r}); from pipeline.job import start_job; "
+    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r}); from pipeline.runner.job import start_job; "
             f"j = start_job('count_test', {params!r}, {str(workdir)!r}, python=sys.executable); "
             "print(j.pid, flush=True); time.sleep(120)")
     launcher = subprocess.Popen([PY, "-c", code], stdout=subprocess.PIPE, text=True, start_new_session=True)
@@ -217,7 +217,7 @@ def test_worker_runs_as_module_and_as_script_path(tmp_path):
         workdir = tmp_path / how
         workdir.mkdir()
         job.write_json_atomic(workdir / job.JOB_FILE, {"kind": "count_test", "params": {"steps": 3, "step_seconds": 0}})
-        argv = ["-m", "pipeline.job_worker"] if how == "module" else [str(ROOT / "pipeline" / "job_worker.py")]
+        argv = ["-m", "pipeline.runner.job_worker"] if how == "module" else [str(ROOT / "pipeline" / "runner" / "job_worker.py")]
         done = subprocess.run([PY, *argv, str(workdir)], cwd=ROOT if how == "module" else tmp_path,
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.encoder import cell_centres, load_encoder
-from pipeline.errors import InputError
-from pipeline.evaluate import evaluate, pose_error
-from pipeline.localize import localize, solve_pnp
-from pipeline.scr_buffer import ViewImage
-from pipeline.scr_train import train_scr
+from pipeline.scr.encoder import cell_centres, load_encoder
+from pipeline.core.errors import InputError
+from pipeline.scr.evaluate import evaluate, pose_error
+from pipeline.scr.localize import localize, solve_pnp
+from pipeline.scr.buffer import ViewImage
+from pipeline.scr.train import train_scr
 from test_scr_synthetic import CAMERA, intersect_room, render, room_images, room_view
-from pipeline.camera import PinholeCamera, pixel_rays
+from pipeline.core.camera import PinholeCamera, pixel_rays
 
 torch.set_num_threads(1)  # shared test machine: one thread beats two under load
 

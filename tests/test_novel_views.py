@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.camera import PinholeCamera, look_at_pose, pose_from_camera_to_world, rotation_angle_deg
-from pipeline.capture import Capture, View
-from pipeline.errors import InputError
-from pipeline.novel_views import (
+from pipeline.core.camera import PinholeCamera, look_at_pose, pose_from_camera_to_world, rotation_angle_deg
+from pipeline.core.capture import Capture, View
+from pipeline.core.errors import InputError
+from pipeline.views.sampling import (
     SamplingSettings,
     frustum_counts,
     neighbour_table,

@@ -61,7 +61,7 @@ def test_demo_runs_every_stage_and_prints_where_the_outputs_are(demo):
 
 
 def test_novel_view_exrs_carry_render_depth_and_poi_layers(demo):
-    from pipeline.exr_io import read_view_exr
+    from pipeline.io.exr import read_view_exr
 
     ws, _ = demo
     files = sorted((ws / "novel" / "exr").glob("*.exr"))
@@ -141,8 +141,8 @@ def test_rerun_skips_every_finished_stage(demo):
 def test_batch_collects_every_scene_into_one_table_and_reports_failures(demo, tmp_path):
     """Two scenes: the demo workspace itself (its config file equals ``demo --small``, so every stage
     is current) and a scene whose COLMAP folder does not exist."""
-    from pipeline.cli import SMALL_DEMO
-    from pipeline.config import deep_merge
+    from pipeline.runner.cli import SMALL_DEMO
+    from pipeline.core.config import deep_merge
 
     ws, _ = demo
     before = manifest(ws)
@@ -180,7 +180,7 @@ def test_changed_setting_reruns_only_the_stages_that_depend_on_it(demo):
 def test_ablation_modes_on_the_demo_workspace(demo):
     """base / poi / por, plus 3dgs+poi because the EXRs carry a Refined layer (added here from the
     render itself: the real refiner needs weights that cannot be fetched here)."""
-    from pipeline.exr_io import add_layers, read_view_exr
+    from pipeline.io.exr import add_layers, read_view_exr
 
     ws, _ = demo
     for f in sorted((ws / "novel" / "exr").glob("*.exr")):

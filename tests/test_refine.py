@@ -18,11 +18,11 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline.camera import PinholeCamera, look_at_pose
-from pipeline.capture import View
-from pipeline.errors import InputError, StageError
-from pipeline import refine
-from pipeline.refine import get_refiner, nearest_reference_view, nearest_reference_views
+from pipeline.core.camera import PinholeCamera, look_at_pose
+from pipeline.core.capture import View
+from pipeline.core.errors import InputError, StageError
+from pipeline.views import refine
+from pipeline.views.refine import get_refiner, nearest_reference_view, nearest_reference_views
 
 torch = pytest.importorskip("torch")
 torch.set_num_threads(2)
@@ -132,7 +132,7 @@ def test_nearest_reference_view_adds_centre_distance_and_rotation_angle():
 
 
 def test_lora_merge_equals_the_unmerged_lora_forward():
-    from pipeline.refine_difix import merge_lora
+    from pipeline.views.difix import merge_lora
 
     g = torch.Generator().manual_seed(1)
     conv = torch.nn.Conv2d(6, 5, 3, padding=1)
@@ -167,7 +167,7 @@ def test_lora_merge_equals_the_unmerged_lora_forward():
 
 
 def test_skip_conv_channels_match_difix_on_the_sd_vae():
-    from pipeline.refine_difix import skip_conv_channels
+    from pipeline.views.difix import skip_conv_channels
 
     # Difix3D's SD-Turbo VAE (widths 128, 256, 512, 512): 512->512, 256->512, 128->512, 128->256.
     assert skip_conv_channels((128, 256, 512, 512)) == [(512, 512), (256, 512), (128, 512), (128, 256)]
@@ -201,7 +201,7 @@ def build_tiny_difix(root, scheduler="DDPMScheduler", seed=0):
     from safetensors.torch import save_file
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    from pipeline.refine_difix import add_skip_convs
+    from pipeline.views.difix import add_skip_convs
 
     torch.manual_seed(seed)
     root.mkdir(parents=True, exist_ok=True)
@@ -284,7 +284,7 @@ def test_difix_loads_skip_convs_and_merges_the_decoder_lora(tiny_difix, difix):
 
 
 def test_skip_free_encode_decode_match_diffusers_autoencoder(difix):
-    from pipeline.refine_difix import decode_with_skips, encode_with_skips
+    from pipeline.views.difix import decode_with_skips, encode_with_skips
 
     x = torch.rand(2, 3, 16, 24) * 2 - 1
     with torch.no_grad():
@@ -430,8 +430,8 @@ def test_missing_packages_are_named_with_the_install_command():
     # A real interpreter in which diffusers cannot be imported (sys.modules entry None blocks it).
     code = (
         "import sys; sys.modules['diffusers'] = None\n"
-        "from pipeline.refine import get_refiner, refiner_status\n"
-        "from pipeline.errors import StageError\n"
+        "from pipeline.views.refine import get_refiner, refiner_status\n"
+        "from pipeline.core.errors import StageError\n"
         "print(refiner_status('difix').summary())\n"
         "try:\n    get_refiner('difix')\nexcept StageError as e:\n    print('ERR', e)\n"
         "print('torch' in sys.modules, 'transformers' in sys.modules)\n"
@@ -445,7 +445,7 @@ def test_missing_packages_are_named_with_the_install_command():
 
 
 def test_check_command_line_reports_json(tiny_difix):
-    res = subprocess.run([sys.executable, "-m", "pipeline.refine", "--check", "difix", "--model", str(tiny_difix[0])],
+    res = subprocess.run([sys.executable, "-m", "pipeline.views.refine", "--check", "difix", "--model", str(tiny_difix[0])],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout)

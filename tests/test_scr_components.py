@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import camera_to_world_matrix, project_points
-from pipeline.datasets import load_7scenes, load_rgb
-from pipeline.encoder import STRIDE, encode, load_encoder, resize_for_encoder, working_size
-from pipeline.errors import InputError
-from pipeline.poi_filter import PoIFilter
-from pipeline.scr_buffer import BufferConfig, ViewImage, augment, build_buffer
-from pipeline.scr_head import SCRHead, head_from_state, head_state
-from pipeline.scr_loss import ace_loss, circle_tau, novel_weight, reprojection
+from pipeline.core.camera import camera_to_world_matrix, project_points
+from pipeline.io.datasets import load_7scenes, load_rgb
+from pipeline.scr.encoder import STRIDE, encode, load_encoder, resize_for_encoder, working_size
+from pipeline.core.errors import InputError
+from pipeline.scr.poi_filter import PoIFilter
+from pipeline.scr.buffer import BufferConfig, ViewImage, augment, build_buffer
+from pipeline.scr.head import SCRHead, head_from_state, head_state
+from pipeline.scr.loss import ace_loss, circle_tau, novel_weight, reprojection
 from test_scr_synthetic import CAMERA, render, room_view
 
 torch.set_num_threads(2)

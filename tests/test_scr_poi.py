@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import PinholeCamera
-from pipeline.capture import View
-from pipeline.errors import InputError
-from pipeline.scr_buffer import ViewImage
-from pipeline.scr_train import train_scr
+from pipeline.core.camera import PinholeCamera
+from pipeline.core.capture import View
+from pipeline.core.errors import InputError
+from pipeline.scr.buffer import ViewImage
+from pipeline.scr.train import train_scr
 from test_scr_synthetic import CAMERA, render, room_images, room_view
 
 torch.set_num_threads(1)

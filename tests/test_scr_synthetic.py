@@ -11,9 +11,9 @@ import math
 import cv2
 import numpy as np
 
-from pipeline.camera import PinholeCamera, look_at_pose, pixel_rays, project_points
-from pipeline.capture import View
-from pipeline.scr_buffer import ViewImage
+from pipeline.core.camera import PinholeCamera, look_at_pose, pixel_rays, project_points
+from pipeline.core.capture import View
+from pipeline.scr.buffer import ViewImage
 
 ROOM_MIN = np.array([-2.0, -1.5, 0.0])
 ROOM_MAX = np.array([2.0, 1.5, 2.5])

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.datasets import load_7scenes, load_rgb
-from pipeline.errors import InputError
-from pipeline.scr_buffer import ViewImage
-from pipeline.scr_head import head_from_state
-from pipeline.scr_train import SCRConfig, run_job, train_scr
+from pipeline.io.datasets import load_7scenes, load_rgb
+from pipeline.core.errors import InputError
+from pipeline.scr.buffer import ViewImage
+from pipeline.scr.head import head_from_state
+from pipeline.scr.train import SCRConfig, run_job, train_scr
 from test_scr_synthetic import render, room_view
 
 torch.set_num_threads(1)  # the test machine is shared: one thread is faster than two under load
@@ -151,7 +151,7 @@ def test_job_entry_point_progress_cancel_and_outputs(redkitchen, tmp_path):
 
 
 def test_job_reads_a_capture_json(redkitchen, tmp_path):
-    from pipeline.capture import Capture, write_capture_json
+    from pipeline.core.capture import Capture, write_capture_json
 
     cap = load_7scenes(redkitchen, frames=[0, 40])
     for v in cap.views:
@@ -161,7 +161,7 @@ def test_job_reads_a_capture_json(redkitchen, tmp_path):
     out = run_job({"capture": str(path), "config": dict(TINY, iterations=10, buffer=dict(image_height=120,
                                                                                        samples_per_image=64))}, rep)
     assert out["status"] == "finished" and out["novel_total"] == 0
-    from pipeline.scr_buffer import BufferConfig, resolved_passes
+    from pipeline.scr.buffer import BufferConfig, resolved_passes
 
     passes = resolved_passes(BufferConfig(image_height=120, samples_per_image=64), 2)
     assert passes > 1  # auto: ACE-style augmented passes fill a small capture's buffer
@@ -185,7 +185,7 @@ def test_distributed_two_cpu_processes_match_single_process(tiny_scene, tmp_path
                            ("single", [sys.executable])):
         spec = tmp_path / f"{name}.json"
         spec.write_text(json.dumps({"config": cfg, "mapping": files, "workdir": str(tmp_path / name)}))
-        proc = subprocess.run([*launcher, "-m", "pipeline.scr_train", str(spec)], cwd=ROOT, env=env,
+        proc = subprocess.run([*launcher, "-m", "pipeline.scr.train", str(spec)], cwd=ROOT, env=env,
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         head = head_from_state(torch.load(tmp_path / name / "head.pt", weights_only=False))

@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 
-from pipeline.config import build_config
+from pipeline.core.config import build_config
 from pipeline.stages import run_pipeline
-from pipeline.workspace import Workspace
+from pipeline.runner.workspace import Workspace
 
 
 def _capture(tmp_path, redkitchen, **scene):
@@ -54,8 +54,8 @@ def test_novel_anchors_mapping_query_or_a_user_pose_file(tmp_path, redkitchen):
     samples around the evaluation poses: "query")."""
     import pytest
 
-    from pipeline.capture import Capture, read_capture_json, write_capture_json
-    from pipeline.errors import InputError
+    from pipeline.core.capture import Capture, read_capture_json, write_capture_json
+    from pipeline.core.errors import InputError
     from pipeline.stages import novel_anchors
 
     ws, _ = _capture(tmp_path, redkitchen, query_every=8)
@@ -80,7 +80,7 @@ def test_query_block_holds_out_runs_of_consecutive_frames(tmp_path, redkitchen):
     ``query_every``-th run; a bad value names the setting."""
     import pytest
 
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     _, cap = _capture(tmp_path / "a", redkitchen, query_every=8, query_block=8)
     kinds = [v["kind"] for v in cap["views"]]

@@ -4,11 +4,12 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.camera import project_points
-from pipeline.synthetic_scene import (
-    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, camera_path, covisible_mask, describe_room, load_depth,
-    open_room, read_capture_json, render_synthetic_capture,
+from pipeline.core.camera import project_points
+from pipeline.blender.demo_room import (
+    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, camera_path, describe_room, open_room, read_capture_json,
+    render_synthetic_capture,
 )
+from pipeline.core.depth import covisible_mask, load_depth
 
 
 def test_committed_template_matches_build_script(fresh_bpy):

@@ -3,9 +3,9 @@ import json
 
 import pytest
 
-from pipeline.config import DEFAULTS, build_config
-from pipeline.errors import InputError
-from pipeline.workspace import Stage, Workspace, is_stage_current, run_stage
+from pipeline.core.config import DEFAULTS, build_config
+from pipeline.core.errors import InputError
+from pipeline.runner.workspace import Stage, Workspace, is_stage_current, run_stage
 
 
 def _counting_stage(name, calls, depends=(), sections=("novel",), fail=False):

@@ -1,0 +1,415 @@
+"""Blender adapter: the "PoI Inspect" compositor node group and a compositor set-up for view EXRs.
+
+Needs Blender 5.0+ (compositor trees are ``scene.compositing_node_group``, Group Output instead of
+Composite, ``ShaderNodeMath``/``ShaderNodeMix`` instead of the old compositor nodes). ``bpy`` is
+imported inside the functions, so this module imports anywhere.
+
+The node group is built by :func:`build_inspect_group`; ``blend_templates/build_templates.py``
+saves it into ``blend_templates/poi_inspect.blend``, which the add-on appends on demand
+(:func:`open_exr_in_compositor`). :func:`describe_node_tree` gives a structural description
+(nodes, types, key values, links) to compare the committed template with what the code builds.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..core.errors import InputError, StageError
+
+INSPECT_GROUP_NAME = "PoI Inspect"
+VIEW_TREE_NAME = "PoI Inspect View"
+TEMPLATE_PATH = Path(__file__).resolve().parents[2] / "blend_templates" / "poi_inspect.blend"
+MIN_BLENDER = (5, 0, 0)
+
+# Outputs of the group, in order; the first is the default view.
+VIEWS = ("Overlay", "Depth View", "Error Heat Map", "Rejected")
+# Image-node passes (EXR layers) wired to the group's inputs of the same name.
+PASS_INPUTS = {"Image": "Image", "POI": "POI", "Depth": "Depth", "ReprojError": "ReprojError"}
+
+OVERLAY_COLOUR = (1.0, 0.0, 1.0, 1.0)  # magenta: rejected pixels
+NO_ERROR_COLOUR = (0.05, 0.05, 0.05, 1.0)  # pixels never evaluated (NaN reprojection error)
+# Heat map of the reprojection error over [0, Error Max]: blue, cyan, green, yellow, red.
+HEAT_RAMP = (
+    (0.0, (0.0, 0.0, 1.0, 1.0)),
+    (0.25, (0.0, 1.0, 1.0, 1.0)),
+    (0.5, (0.0, 1.0, 0.0, 1.0)),
+    (0.75, (1.0, 1.0, 0.0, 1.0)),
+    (1.0, (1.0, 0.0, 0.0, 1.0)),
+)
+
+# (name, socket type, default, min, max, description)
+_GROUP_INPUTS = (
+    ("Image", "NodeSocketColor", (0.0, 0.0, 0.0, 1.0), None, None, "Beauty (EXR Combined pass)"),
+    ("POI", "NodeSocketFloat", 1.0, 0.0, 1.0, "PoI mask: 1 kept, 0 rejected"),
+    ("Depth", "NodeSocketFloat", 0.0, None, None, "Camera z in metres"),
+    ("ReprojError", "NodeSocketFloat", 0.0, None, None, "Reprojection error in pixels (NaN: not evaluated)"),
+    ("Overlay Colour", "NodeSocketColor", OVERLAY_COLOUR, None, None, "Colour of rejected pixels"),
+    ("Overlay Opacity", "NodeSocketFloat", 1.0, 0.0, 1.0, "How strongly rejected pixels are tinted"),
+    ("Depth Near", "NodeSocketFloat", 0.0, 0.0, None, "Depth shown black (metres)"),
+    ("Depth Far", "NodeSocketFloat", 5.0, 0.0, None, "Depth shown white (metres)"),
+    ("Error Max", "NodeSocketFloat", 10.0, 0.0, None, "Reprojection error shown red (pixels)"),
+)
+_GROUP_OUTPUTS = (
+    ("Overlay", "NodeSocketColor", "Beauty with rejected pixels in the overlay colour"),
+    ("Depth View", "NodeSocketColor", "Depth mapped from Near (black) to Far (white)"),
+    ("Error Heat Map", "NodeSocketColor", "Reprojection error, blue (0) to red (Error Max); dark grey: not evaluated"),
+    ("Rejected", "NodeSocketFloat", "1 where the PoI filter rejected the pixel"),
+)
+
+
+def _bpy():
+    import bpy
+
+    if tuple(bpy.app.version) < MIN_BLENDER:
+        raise StageError(
+            f"the PoI compositor set-up needs Blender {'.'.join(map(str, MIN_BLENDER[:2]))} or newer "
+            f"(this is {bpy.app.version_string}); the EXR files themselves open in any compositor"
+        )
+    return bpy
+
+
+def _socket(sockets, key: str):
+    """A node socket by identifier, else by name among the available sockets."""
+    for s in sockets:
+        if s.identifier == key:
+            return s
+    for s in sockets:
+        if s.name == key and getattr(s, "enabled", True) and not getattr(s, "is_unavailable", False):
+            return s
+    raise KeyError(key)
+
+
+def build_inspect_group(name: str = INSPECT_GROUP_NAME):
+    """Create the "PoI Inspect" compositor node group in ``bpy.data`` and return it.
+
+    Inputs: Image, POI, Depth, ReprojError (the EXR passes) plus display settings; outputs:
+    Overlay (beauty, rejected pixels in the overlay colour), Depth View, Error Heat Map, Rejected.
+    """
+    bpy = _bpy()
+    group = bpy.data.node_groups.new(name, "CompositorNodeTree")
+    group.description = "PoI: beauty with rejected pixels overlaid, depth view, reprojection-error heat map"
+    for sock_name, sock_type, default, lo, hi, doc in _GROUP_INPUTS:
+        item = group.interface.new_socket(sock_name, in_out="INPUT", socket_type=sock_type, description=doc)
+        item.default_value = default
+        if lo is not None:
+            item.min_value = lo
+        if hi is not None:
+            item.max_value = hi
+    for sock_name, sock_type, doc in _GROUP_OUTPUTS:
+        group.interface.new_socket(sock_name, in_out="OUTPUT", socket_type=sock_type, description=doc)
+
+    nodes, links = group.nodes, group.links
+    gin = nodes.new("NodeGroupInput")
+    gin.name, gin.location = "Group Input", (-900, 0)
+    gout = nodes.new("NodeGroupOutput")
+    gout.name, gout.location = "Group Output", (600, 0)
+
+    def math(node_name, operation, location, clamp=False):
+        node = nodes.new("ShaderNodeMath")
+        node.name = node.label = node_name
+        node.operation = operation
+        node.use_clamp = clamp
+        node.location = location
+        return node
+
+    def mix(node_name, location):
+        node = nodes.new("ShaderNodeMix")
+        node.name = node.label = node_name
+        node.data_type = "RGBA"
+        node.blend_type = "MIX"
+        node.clamp_factor = True
+        node.location = location
+        return node
+
+    def map_range(node_name, location):
+        node = nodes.new("ShaderNodeMapRange")
+        node.name = node.label = node_name
+        node.data_type = "FLOAT"
+        node.interpolation_type = "LINEAR"
+        node.clamp = True
+        node.location = location
+        _socket(node.inputs, "To Min").default_value = 0.0
+        _socket(node.inputs, "To Max").default_value = 1.0
+        return node
+
+    # Overlay: factor = (1 - POI) * opacity; mix(beauty, overlay colour, factor).
+    rejected = math("Rejected", "SUBTRACT", (-600, 300), clamp=True)
+    rejected.inputs[0].default_value = 1.0
+    links.new(gin.outputs["POI"], rejected.inputs[1])
+    factor = math("Overlay Factor", "MULTIPLY", (-400, 300), clamp=True)
+    links.new(rejected.outputs[0], factor.inputs[0])
+    links.new(gin.outputs["Overlay Opacity"], factor.inputs[1])
+    overlay = mix("Overlay Mix", (-150, 300))
+    links.new(factor.outputs[0], _socket(overlay.inputs, "Factor_Float"))
+    links.new(gin.outputs["Image"], _socket(overlay.inputs, "A_Color"))
+    links.new(gin.outputs["Overlay Colour"], _socket(overlay.inputs, "B_Color"))
+    links.new(_socket(overlay.outputs, "Result_Color"), gout.inputs["Overlay"])
+    links.new(rejected.outputs[0], gout.inputs["Rejected"])
+
+    # Depth view: (depth - near) / (far - near), clamped to [0, 1].
+    depth = map_range("Depth Range", (-400, 0))
+    links.new(gin.outputs["Depth"], _socket(depth.inputs, "Value"))
+    links.new(gin.outputs["Depth Near"], _socket(depth.inputs, "From Min"))
+    links.new(gin.outputs["Depth Far"], _socket(depth.inputs, "From Max"))
+    links.new(_socket(depth.outputs, "Result"), gout.inputs["Depth View"])
+
+    # Heat map. NaN (never evaluated) must not reach the mix: NaN * 0 is still NaN. MINIMUM
+    # returns its finite operand when the first one is NaN, so the ramp sees a finite value, and
+    # "Evaluated" (COMPARE x with x: 0 for NaN) picks the dark grey for those pixels.
+    evaluated = math("Evaluated", "COMPARE", (-600, -300))
+    links.new(gin.outputs["ReprojError"], evaluated.inputs[0])
+    links.new(gin.outputs["ReprojError"], evaluated.inputs[1])
+    evaluated.inputs[2].default_value = 0.0
+    finite = math("Finite Error", "MINIMUM", (-600, -500))
+    links.new(gin.outputs["ReprojError"], finite.inputs[0])
+    links.new(gin.outputs["Error Max"], finite.inputs[1])
+    error = map_range("Error Range", (-400, -450))
+    links.new(finite.outputs[0], _socket(error.inputs, "Value"))
+    _socket(error.inputs, "From Min").default_value = 0.0
+    links.new(gin.outputs["Error Max"], _socket(error.inputs, "From Max"))
+    ramp = nodes.new("ShaderNodeValToRGB")
+    ramp.name = ramp.label = "Heat Ramp"
+    ramp.location = (-200, -450)
+    elements = ramp.color_ramp.elements
+    while len(elements) < len(HEAT_RAMP):
+        elements.new(0.5)
+    for element, (position, colour) in zip(elements, HEAT_RAMP):
+        element.position = position
+        element.color = colour
+    ramp.color_ramp.interpolation = "LINEAR"
+    links.new(_socket(error.outputs, "Result"), ramp.inputs[0])
+    heat = mix("Heat Mix", (100, -300))
+    links.new(evaluated.outputs[0], _socket(heat.inputs, "Factor_Float"))
+    _socket(heat.inputs, "A_Color").default_value = NO_ERROR_COLOUR
+    links.new(ramp.outputs["Color"], _socket(heat.inputs, "B_Color"))
+    links.new(_socket(heat.outputs, "Result_Color"), gout.inputs["Error Heat Map"])
+    return group
+
+
+def _value(v):
+    if isinstance(v, float):
+        return round(v, 6)
+    if hasattr(v, "__len__") and not isinstance(v, str):
+        return [_value(x) for x in v]
+    return v
+
+
+_NODE_PROPS = ("operation", "use_clamp", "data_type", "blend_type", "clamp_factor", "clamp",
+               "interpolation_type", "clamp_result")
+
+
+def describe_node_tree(tree) -> dict:
+    """Structural description of a node tree: interface, nodes (type, key values), links.
+
+    Unlinked input default values and colour-ramp stops are included; locations are not.
+    """
+    interface = []
+    for item in tree.interface.items_tree:
+        if getattr(item, "item_type", "SOCKET") != "SOCKET":
+            continue
+        entry = {"name": item.name, "in_out": item.in_out, "socket_type": item.socket_type}
+        for prop in ("default_value", "min_value", "max_value"):
+            if hasattr(item, prop):
+                entry[prop] = _value(getattr(item, prop))
+        interface.append(entry)
+    nodes = {}
+    for node in tree.nodes:
+        entry = {"type": node.bl_idname}
+        for prop in _NODE_PROPS:
+            if hasattr(node, prop):
+                entry[prop] = _value(getattr(node, prop))
+        if getattr(node, "node_tree", None) is not None:
+            entry["node_tree"] = node.node_tree.name
+        defaults = {}
+        for sock in node.inputs:
+            if sock.is_linked or not sock.enabled or not hasattr(sock, "default_value"):
+                continue
+            defaults[sock.identifier] = _value(sock.default_value)
+        entry["defaults"] = defaults
+        if node.bl_idname == "ShaderNodeValToRGB":
+            entry["ramp"] = [[_value(e.position), _value(e.color)] for e in node.color_ramp.elements]
+            entry["ramp_interpolation"] = node.color_ramp.interpolation
+        nodes[node.name] = entry
+    links = sorted(
+        [l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier] for l in tree.links
+    )
+    return {"name": tree.name, "type": tree.bl_idname, "interface": interface, "nodes": nodes, "links": links}
+
+
+def save_template(path=TEMPLATE_PATH) -> Path:
+    """Build the node group and write it (only it) into a compressed .blend; returns the path."""
+    bpy = _bpy()
+    import os
+
+    path = Path(path)
+    old = bpy.data.node_groups.get(INSPECT_GROUP_NAME)
+    if old is not None:
+        bpy.data.node_groups.remove(old)
+    group = build_inspect_group()
+    group.use_fake_user = True
+    tmp = path.with_name(f".{path.name}.tmp.blend")
+    bpy.data.libraries.write(str(tmp), {group}, fake_user=True, compress=True)
+    os.replace(tmp, path)
+    return path
+
+
+def load_inspect_group(template_path=TEMPLATE_PATH):
+    """The "PoI Inspect" group: already in the file, else appended from the template .blend."""
+    bpy = _bpy()
+    group = bpy.data.node_groups.get(INSPECT_GROUP_NAME)
+    if group is not None and group.library is None:
+        return group
+    template_path = Path(template_path)
+    if not template_path.is_file():
+        raise InputError(template_path, "compositor template not found (run blend_templates/build_templates.py)")
+    with bpy.data.libraries.load(str(template_path), link=False) as (src, dst):
+        if INSPECT_GROUP_NAME not in src.node_groups:
+            raise InputError(template_path, f"has no node group {INSPECT_GROUP_NAME!r}")
+        dst.node_groups = [INSPECT_GROUP_NAME]
+    return dst.node_groups[0]
+
+
+EXR_MAGIC = b"\x76\x2f\x31\x01"
+
+
+def _check_exr_file(path: Path) -> None:
+    """bpy- and OpenEXR-free check that ``path`` is an EXR file (Blender's Python has no OpenEXR)."""
+    if not path.is_file():
+        raise InputError(path, "EXR file not found")
+    with open(path, "rb") as f:
+        if f.read(4) != EXR_MAGIC:
+            raise InputError(path, "not an OpenEXR file")
+
+
+def open_exr_in_compositor(exr_path, *, scene=None, view: str = "Overlay", template_path=TEMPLATE_PATH):
+    """Show a view EXR through "PoI Inspect" in the scene's compositor; returns the compositor tree.
+
+    The scene's compositor tree becomes "PoI Inspect View": an Image node with the EXR, the group
+    (appended from the template on demand) and the chosen ``view`` (one of ``VIEWS``) at the
+    Group Output and a Viewer (the editor's backdrop). Layers missing from the file leave the
+    group's defaults (e.g. POI = 1). On error the scene's compositor is left as it was.
+    """
+    bpy = _bpy()
+    exr_path = Path(exr_path)
+    _check_exr_file(exr_path)
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, not {view!r}")
+    scene = scene or bpy.context.scene
+    try:
+        image = bpy.data.images.load(str(exr_path), check_existing=True)
+    except RuntimeError as exc:
+        raise InputError(exr_path, f"Blender cannot load it ({exc})") from None
+    image.reload()  # pick up a file rewritten by add_layers
+    group = load_inspect_group(template_path)
+
+    tree = bpy.data.node_groups.new(VIEW_TREE_NAME, "CompositorNodeTree")
+    try:
+        _fill_view_tree(tree, image, group, view, exr_path)
+    except BaseException:
+        bpy.data.node_groups.remove(tree)
+        raise
+    old = bpy.data.node_groups.get(VIEW_TREE_NAME)
+    if old is not None and old != tree and old.bl_idname == "CompositorNodeTree":
+        if scene.compositing_node_group == old:
+            scene.compositing_node_group = None
+        if old.users == 0:
+            bpy.data.node_groups.remove(old)
+    tree.name = VIEW_TREE_NAME
+    scene.compositing_node_group = tree
+    return tree
+
+
+def _fill_view_tree(tree, image, group, view: str, exr_path: Path) -> None:
+    tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    image_node = tree.nodes.new("CompositorNodeImage")
+    image_node.name = image_node.label = "PoI EXR"
+    image_node.image = image
+    image_node.location = (-400, 0)
+    passes = {s.name: s for s in image_node.outputs if s.enabled}
+    beauty = passes.get("Combined") or passes.get("Image")
+    if beauty is None:
+        raise InputError(exr_path, "has no beauty (R, G, B) layer for the compositor")
+    group_node = tree.nodes.new("CompositorNodeGroup")
+    group_node.name = "PoI Inspect"
+    group_node.node_tree = group
+    group_node.location = (0, 0)
+    out = tree.nodes.new("NodeGroupOutput")
+    out.name = "Group Output"
+    out.location = (300, 0)
+    tree.links.new(beauty, group_node.inputs["Image"])
+    for pass_name, input_name in PASS_INPUTS.items():
+        if pass_name != "Image" and pass_name in passes:
+            tree.links.new(passes[pass_name], group_node.inputs[input_name])
+    tree.links.new(group_node.outputs[view], out.inputs[0])
+    viewer = tree.nodes.new("CompositorNodeViewer")  # the compositor editor's backdrop
+    viewer.name = "Viewer"
+    viewer.location = (300, -200)
+    tree.links.new(group_node.outputs[view], viewer.inputs[0])
+
+
+def summarise_exr(exr_path, python_preference: str = "") -> str:
+    """``exr_io.inspect_exr`` of a file, also from Blender, whose Python lacks the OpenEXR module.
+
+    Without OpenEXR here, the summary comes from ``python -m pipeline.io.exr inspect`` run by the
+    job Python (add-on preference, ``$POI_PYTHON`` or a ``.venv`` beside the add-on).
+    """
+    exr_path = Path(exr_path)
+    _check_exr_file(exr_path)
+    try:
+        import OpenEXR  # noqa: F401
+    except ImportError:
+        import subprocess
+
+        from ..runner.job import find_job_python
+
+        python = find_job_python(python_preference, addon_dir=Path(__file__).resolve().parents[2], module="OpenEXR")
+        proc = subprocess.run([python, "-m", "pipeline.io.exr", "inspect", str(exr_path)],
+                              cwd=str(Path(__file__).resolve().parents[2]), stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True, timeout=300)
+        if proc.returncode != 0:
+            problem = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit status {proc.returncode}"
+            raise InputError(None, problem.removeprefix("error: "))
+        return proc.stdout.strip()
+    from ..io.exr import inspect_exr
+
+    return inspect_exr(exr_path)
+
+
+def render_inspect_png(exr_path, png_path, *, view: str = "Overlay", scene=None, template_path=TEMPLATE_PATH) -> Path:
+    """Render the compositor result for one view EXR to an 8-bit sRGB PNG at the EXR's size.
+
+    Sets up the compositor with :func:`open_exr_in_compositor`, then renders a tiny Cycles frame
+    (1 sample; the compositor output replaces it). View transform "Standard": PNG values are the
+    sRGB encoding of the compositor's linear output.
+    """
+    bpy = _bpy()
+    from ..io.exr import image_size, read_header
+
+    W, H = image_size(read_header(exr_path))
+    scene = scene or bpy.context.scene
+    open_exr_in_compositor(exr_path, scene=scene, view=view, template_path=template_path)
+    if scene.camera is None:
+        cam = bpy.data.objects.new("PoI Inspect Camera", bpy.data.cameras.new("PoI Inspect Camera"))
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+    render = scene.render
+    render.engine = "CYCLES"
+    scene.cycles.samples = 1
+    scene.cycles.use_denoising = False
+    render.resolution_x, render.resolution_y, render.resolution_percentage = W, H, 100
+    render.use_compositing = True
+    render.dither_intensity = 0.0  # exact 8-bit values
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    settings = render.image_settings
+    settings.file_format = "PNG"
+    settings.color_mode = "RGB"
+    settings.color_depth = "8"
+    png_path = Path(png_path)
+    render.filepath = str(png_path)
+    render.use_file_extension = False
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    if not png_path.is_file():
+        raise StageError(f"{png_path}: Blender rendered no image")
+    return png_path

@@ -1,0 +1,448 @@
+"""A synthetic textured indoor room, rendered by Blender (Cycles) into a capture with exact poses.
+
+This is the embedded demo scene and the test scene for every stage: it gives images, metric depth
+and camera poses that are exact by construction. The room is built in code (``build_room``) so the
+committed template ``blend_templates/demo_room.blend`` can be checked against it.
+
+Materials are emission-only procedural textures: renders are noise-free at a few samples (the
+samples only anti-alias) and view-independent, which is what 3DGS and SCR expect of a static scene.
+
+Blender adapter: needs ``bpy`` (the bpy module or a real Blender); imported lazily.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.camera import PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose
+from ..core.capture import Capture, View, read_capture_json, write_capture_json  # noqa: F401 (re-exported)
+from ..core.color import linear_to_srgb
+from ..core.depth import depth_path, sparse_points_from_depth
+
+ROOM_COLLECTION = "PoI Demo Room"
+ROOM_SIZE = (4.0, 3.0, 2.5)
+TEMPLATE_MIN_VERSION = (5, 0, 0)  # the Blender version that saved demo_room.blend
+DEMO_ROOM_BLEND = Path(__file__).resolve().parents[2] / "blend_templates" / "demo_room.blend"  # x, y, z extent in metres; floor at z = 0, centred on x = y = 0
+
+
+@dataclass(frozen=True)
+class SyntheticCaptureConfig:
+    n_mapping: int = 24
+    n_query: int = 8
+    width: int = 160
+    height: int = 120
+    fov_deg: float = 75.0
+    samples: int = 4
+    seed: int = 0
+    sparse_points: int = 4000
+    # Extra mapping cameras looking up (pitch +0.3 rad over the first ring, same ellipse, headings
+    # shifted by half a step): n_mapping_up more views that observe the tops of the walls.
+    n_mapping_up: int = 0
+
+
+# ------------------------------------------------------------------------------------- scene build
+
+def _emission_material(bpy, name: str, kind: str, colours, scale: float):
+    """An emission material whose colour is a procedural texture (kind: checker/brick/voronoi/noise/wave)."""
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    emit = nt.nodes.new("ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 1.0
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    c1, c2 = colours
+    if kind == "checker":
+        tex = nt.nodes.new("ShaderNodeTexChecker")
+        tex.inputs["Color1"].default_value = (*c1, 1.0)
+        tex.inputs["Color2"].default_value = (*c2, 1.0)
+        tex.inputs["Scale"].default_value = scale
+        colour_out = tex.outputs["Color"]
+    elif kind == "brick":
+        tex = nt.nodes.new("ShaderNodeTexBrick")
+        tex.inputs["Color1"].default_value = (*c1, 1.0)
+        tex.inputs["Color2"].default_value = (*c2, 1.0)
+        tex.inputs["Mortar"].default_value = (0.9, 0.9, 0.85, 1.0)
+        tex.inputs["Scale"].default_value = scale
+        colour_out = tex.outputs["Color"]
+    else:
+        if kind == "voronoi":
+            tex = nt.nodes.new("ShaderNodeTexVoronoi")
+            fac = tex.outputs["Distance"]
+        elif kind == "wave":
+            tex = nt.nodes.new("ShaderNodeTexWave")
+            tex.inputs["Distortion"].default_value = 4.0
+            fac = tex.outputs["Fac"]
+        else:
+            tex = nt.nodes.new("ShaderNodeTexNoise")
+            tex.inputs["Detail"].default_value = 6.0
+            fac = tex.outputs["Fac"]
+        tex.inputs["Scale"].default_value = scale
+        ramp = nt.nodes.new("ShaderNodeValToRGB")
+        ramp.color_ramp.elements[0].color = (*c1, 1.0)
+        ramp.color_ramp.elements[1].color = (*c2, 1.0)
+        nt.links.new(fac, ramp.inputs["Fac"])
+        colour_out = ramp.outputs["Color"]
+    nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
+    # Random-coloured cells over the pattern make every patch of the room distinctive.
+    cells = nt.nodes.new("ShaderNodeTexVoronoi")
+    cells.inputs["Scale"].default_value = 2.0 * scale
+    nt.links.new(coord.outputs["Object"], cells.inputs["Vector"])
+    mix = nt.nodes.new("ShaderNodeMixRGB")
+    mix.blend_type = "MULTIPLY"
+    mix.inputs["Fac"].default_value = 0.85  # strong: grey levels differ per cell (SCR sees grey)
+    nt.links.new(colour_out, mix.inputs["Color1"])
+    nt.links.new(cells.outputs["Color"], mix.inputs["Color2"])
+    nt.links.new(mix.outputs["Color"], emit.inputs["Color"])
+    nt.links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    return mat
+
+
+def _box(bpy, collection, name, size, location, material):
+    import bmesh
+
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    for v in bm.verts:
+        v.co.x *= size[0]
+        v.co.y *= size[1]
+        v.co.z *= size[2]
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    obj.location = location
+    collection.objects.link(obj)
+    return obj
+
+
+def _plane(bpy, collection, name, corners, material):
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(c) for c in corners], [], [(0, 1, 2, 3)])
+    mesh.update()
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    collection.objects.link(obj)
+    return obj
+
+
+def build_room(scene=None):
+    """Build the demo room into ``scene`` (default: the current scene) and return its collection.
+
+    Walls, floor and ceiling each carry a distinct procedural texture; a few boxes and a pillar add
+    parallax. Deterministic: the same call builds the same scene.
+    """
+    import bpy
+
+    scene = scene or bpy.context.scene
+    coll = bpy.data.collections.get(ROOM_COLLECTION)
+    if coll is None:
+        coll = bpy.data.collections.new(ROOM_COLLECTION)
+        scene.collection.children.link(coll)
+    sx, sy, sz = ROOM_SIZE[0] / 2, ROOM_SIZE[1] / 2, ROOM_SIZE[2]
+    m = {
+        "floor": _emission_material(bpy, "PoI Floor", "checker", ((0.55, 0.42, 0.3), (0.12, 0.09, 0.07)), 6.0),
+        "ceiling": _emission_material(bpy, "PoI Ceiling", "noise", ((0.9, 0.9, 0.85), (0.5, 0.55, 0.6)), 3.0),
+        "north": _emission_material(bpy, "PoI Wall North", "checker", ((0.8, 0.3, 0.2), (0.3, 0.1, 0.08)), 5.0),
+        "south": _emission_material(bpy, "PoI Wall South", "voronoi", ((0.05, 0.2, 0.45), (0.8, 0.85, 0.9)), 5.0),
+        "east": _emission_material(bpy, "PoI Wall East", "wave", ((0.03, 0.15, 0.05), (1.0, 0.95, 0.5)), 2.5),
+        "west": _emission_material(bpy, "PoI Wall West", "noise", ((0.15, 0.02, 0.2), (1.0, 0.85, 0.3)), 4.0),
+        "box_a": _emission_material(bpy, "PoI Box A", "checker", ((0.9, 0.9, 0.9), (0.1, 0.3, 0.7)), 8.0),
+        "box_b": _emission_material(bpy, "PoI Box B", "voronoi", ((0.9, 0.3, 0.1), (0.1, 0.1, 0.1)), 9.0),
+        "pillar": _emission_material(bpy, "PoI Pillar", "wave", ((0.3, 0.3, 0.32), (0.9, 0.9, 0.85)), 7.0),
+    }
+    _plane(bpy, coll, "Floor", [(-sx, -sy, 0), (sx, -sy, 0), (sx, sy, 0), (-sx, sy, 0)], m["floor"])
+    _plane(bpy, coll, "Ceiling", [(-sx, -sy, sz), (-sx, sy, sz), (sx, sy, sz), (sx, -sy, sz)], m["ceiling"])
+    _plane(bpy, coll, "Wall North", [(-sx, sy, 0), (sx, sy, 0), (sx, sy, sz), (-sx, sy, sz)], m["north"])
+    _plane(bpy, coll, "Wall South", [(sx, -sy, 0), (-sx, -sy, 0), (-sx, -sy, sz), (sx, -sy, sz)], m["south"])
+    _plane(bpy, coll, "Wall East", [(sx, sy, 0), (sx, -sy, 0), (sx, -sy, sz), (sx, sy, sz)], m["east"])
+    _plane(bpy, coll, "Wall West", [(-sx, -sy, 0), (-sx, sy, 0), (-sx, sy, sz), (-sx, -sy, sz)], m["west"])
+    _box(bpy, coll, "Box A", (0.6, 0.5, 0.7), (1.3, 0.9, 0.35), m["box_a"])
+    _box(bpy, coll, "Box B", (0.5, 0.8, 0.45), (-1.4, -0.8, 0.225), m["box_b"])
+    _box(bpy, coll, "Pillar", (0.25, 0.25, 2.5), (-1.2, 1.0, 1.25), m["pillar"])
+    _box(bpy, coll, "Shelf", (1.0, 0.3, 0.15), (0.4, -1.3, 1.3), m["box_a"])
+    world = bpy.data.worlds.new("PoI Demo World")
+    world.use_nodes = True
+    bg = world.node_tree.nodes.get("Background")
+    if bg is not None:
+        bg.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    scene.world = world
+    return coll
+
+
+# ------------------------------------------------------------------------------------- camera path
+
+def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
+    """Mapping and query cameras inside the room, looking outwards at the walls.
+
+    Mapping cameras lie on an ellipse around the room centre; queries lie between them, at other
+    heights and headings, so none coincides with a mapping view.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    f = cfg.width / 2.0 / math.tan(math.radians(cfg.fov_deg) / 2.0)
+    cam = PinholeCamera(cfg.width, cfg.height, f, f, cfg.width / 2.0, cfg.height / 2.0)
+
+    def make(phi, height, heading_offset, pitch, name, kind):
+        eye = np.array([0.6 * math.cos(phi), 0.4 * math.sin(phi), height])
+        heading = phi + heading_offset
+        target = eye + np.array([math.cos(heading), math.sin(heading), math.tan(pitch)])
+        R, t = look_at_pose(eye, target, up=(0.0, 0.0, 1.0))
+        return View(name=name, camera=cam, R=R, t=t, image_path=f"images/{name}.png", kind=kind)
+
+    mapping = []
+    for i in range(cfg.n_mapping):
+        phi = 2 * math.pi * i / cfg.n_mapping
+        mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), -0.25 + 0.2 * math.sin(5 * phi),
+                            f"map_{i:03d}", "mapping"))
+    for i in range(cfg.n_mapping_up):
+        phi = 2 * math.pi * (i + 0.5) / cfg.n_mapping_up
+        mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), 0.05 + 0.2 * math.sin(5 * phi),
+                            f"map_{cfg.n_mapping + i:03d}", "mapping"))
+    query = []
+    for j in range(cfg.n_query):
+        phi = 2 * math.pi * (j + 0.5) / cfg.n_query + rng.uniform(-0.1, 0.1)
+        query.append(make(phi, 1.3 + rng.uniform(-0.12, 0.12), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.0),
+                          f"query_{j:03d}", "query"))
+    return mapping, query
+
+
+# ------------------------------------------------------------------------------------- rendering
+
+def _setup_camera_object(bpy, scene, view: View):
+    p = blender_params_from_pinhole(view.camera)
+    cam_data = bpy.data.cameras.new(view.name)
+    cam_data.lens = p.lens
+    cam_data.sensor_width = p.sensor_width
+    cam_data.sensor_fit = p.sensor_fit
+    cam_data.shift_x = p.shift_x
+    cam_data.shift_y = p.shift_y
+    cam_data.clip_start = 0.01
+    cam_data.clip_end = 100.0
+    obj = bpy.data.objects.new(view.name, cam_data)
+    scene.collection.objects.link(obj)
+    M = blender_matrix_from_pose(view.R, view.t)
+    from mathutils import Matrix
+
+    obj.matrix_world = Matrix(M.tolist())
+    scene.render.resolution_x = p.resolution_x
+    scene.render.resolution_y = p.resolution_y
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = p.pixel_aspect_x
+    scene.render.pixel_aspect_y = p.pixel_aspect_y
+    scene.camera = obj
+    return obj
+
+
+def _configure_render(bpy, scene, samples: int):
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.cycles.use_denoising = False
+    if hasattr(scene.cycles, "use_adaptive_sampling"):
+        scene.cycles.use_adaptive_sampling = False
+    scene.cycles.max_bounces = 0  # emission only: no light transport needed
+    scene.render.film_transparent = False
+    settings = scene.render.image_settings
+    if hasattr(settings, "media_type"):  # Blender 5.0: media type before file format
+        settings.media_type = "IMAGE"
+    settings.file_format = "OPEN_EXR"
+    settings.color_mode = "RGBA"
+    settings.color_depth = "32"
+    scene.render.use_persistent_data = True
+
+
+def _read_render_exr(path: str) -> np.ndarray:
+    """The linear RGB of a render saved as a float EXR, read by Blender itself (``(H, W, 3)``,
+    top row first). Blender's reader, not the OpenEXR module: inside a Blender binary the pip
+    OpenEXR library clashes with Blender's own copy (Blender 3.4 crashes on it)."""
+    import bpy
+
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        w, h = img.size
+        buf = np.empty(w * h * 4, dtype=np.float32)
+        img.pixels.foreach_get(buf)
+    finally:
+        bpy.data.images.remove(img)
+    return np.ascontiguousarray(buf.reshape(h, w, 4)[::-1, :, :3])
+
+
+def scene_bvh(bpy, collection):
+    """One BVH tree over every mesh of ``collection`` in world coordinates."""
+    import bmesh
+    from mathutils.bvhtree import BVHTree
+
+    bm = bmesh.new()
+    mesh = bpy.data.meshes.new("_poi_tmp")
+    for obj in [o for o in collection.all_objects if o.type == "MESH"]:
+        tmp = bmesh.new()
+        tmp.from_mesh(obj.data)
+        tmp.transform(obj.matrix_world)
+        tmp.to_mesh(mesh)
+        tmp.free()
+        bm.from_mesh(mesh)
+    bpy.data.meshes.remove(mesh)
+    tree = BVHTree.FromBMesh(bm)
+    bm.free()
+    return tree
+
+
+def ray_cast_depth(tree, view: View) -> np.ndarray:
+    """Metric camera-z depth at every pixel centre (inf where no surface), exact by ray casting.
+
+    (Blender 5.0's multilayer render output of the bpy module carries only the Combined pass, so
+    depth comes from the geometry itself; that is also exact at pixel centres, unlike an
+    anti-aliased Z pass.)
+    """
+    from mathutils import Vector
+
+    cam = view.camera
+    H, W = cam.height, cam.width
+    origin = Vector(view.centre.tolist())
+    xs = (np.arange(W) + 0.5 - cam.cx) / cam.fx
+    ys = (np.arange(H) + 0.5 - cam.cy) / cam.fy
+    Rt = view.R.T
+    depth = np.full((H, W), np.inf, dtype=np.float32)
+    ray_cast = tree.ray_cast
+    for i in range(H):
+        dirs = np.stack([xs, np.full(W, ys[i]), np.ones(W)], axis=1) @ Rt.T  # world directions, z_cam = 1
+        for j in range(W):
+            d = dirs[j]
+            n = float(np.sqrt(d @ d))
+            hit = ray_cast(origin, Vector((d[0] / n, d[1] / n, d[2] / n)))
+            if hit[0] is not None:
+                depth[i, j] = hit[3] / n  # distance along the ray -> camera z
+    return depth
+
+
+def open_room(blend_path: str | os.PathLike | None = None):
+    """Load the demo room: the committed template when present, else built in code."""
+    import bpy
+
+    path = Path(blend_path) if blend_path is not None else DEMO_ROOM_BLEND
+    if blend_path is None and tuple(bpy.app.version) < TEMPLATE_MIN_VERSION:
+        # The committed template is saved by Blender 5.0, whose file format older Blenders cannot
+        # read; build_room makes the same room there (test_blend_templates pins the equality).
+        print(f"[demo] Blender {bpy.app.version_string} cannot read the 5.0 template; building the room in code",
+              flush=True)
+        path = Path("")
+    if path.is_file():
+        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    else:
+        if blend_path is not None:
+            from ..core.errors import InputError
+
+            raise InputError(path, "demo room .blend not found")
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        build_room(bpy.context.scene)
+    return bpy.context.scene
+
+
+def describe_room() -> dict:
+    """A structural description of the loaded room (objects, mesh sizes, materials, texture nodes),
+    used to check that the committed template matches what :func:`build_room` builds."""
+    import bpy
+
+    bpy.context.view_layer.update()  # object matrices are stale until the depsgraph runs
+    coll = bpy.data.collections[ROOM_COLLECTION]
+    objs = {}
+    for o in sorted(coll.all_objects, key=lambda o: o.name):
+        bb = np.array([o.matrix_world @ __import__("mathutils").Vector(c) for c in o.bound_box])
+        objs[o.name] = {
+            "type": o.type,
+            "bounds": np.round(np.concatenate([bb.min(0), bb.max(0)]), 4).tolist(),
+            "materials": [m.name for m in o.data.materials] if o.type == "MESH" else [],
+        }
+    mats = {}
+    for m in sorted({m for o in coll.all_objects if o.type == "MESH" for m in o.data.materials}, key=lambda m: m.name):
+        mats[m.name] = sorted((n.bl_idname, round(float(n.inputs["Scale"].default_value), 4) if "Scale" in n.inputs else None)
+                              for n in m.node_tree.nodes)
+    return {"objects": objs, "materials": mats}
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence the process's C-level stdout (Blender's per-tile render log) for a block."""
+    import sys
+
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file: nothing to silence
+        yield
+        return
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+def render_synthetic_capture(out_dir: str | os.PathLike, cfg: SyntheticCaptureConfig = SyntheticCaptureConfig(),
+                             *, progress=None, blend_path: str | os.PathLike | None = None) -> Capture:
+    """Render the demo room from the camera path into ``out_dir``.
+
+    Writes ``images/<name>.png`` (sRGB 8-bit), ``depth/<name>.npy`` (float32 metres, camera z) and
+    ``capture.json`` (poses and intrinsics, COLMAP convention). Returns the Capture with mapping and
+    query views, and sparse points back-projected from the mapping depth maps (with colours and the
+    number of mapping views that see each point).
+    """
+    import bpy
+    import cv2
+
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    open_room(blend_path)
+    scene = bpy.context.scene
+    _configure_render(bpy, scene, cfg.samples)
+    mapping, query = camera_path(cfg)
+    views = mapping + query
+    tmp = tempfile.mkdtemp(prefix="poi_render_")
+    iterator = views
+    if progress is None:
+        try:
+            from tqdm import tqdm
+
+            iterator = tqdm(views, desc="render synthetic capture", unit="view", disable=None)
+        except ImportError:
+            pass
+    tree = scene_bvh(bpy, bpy.data.collections[ROOM_COLLECTION])
+    depths = {}
+    images = {}
+    for v in iterator:
+        obj = _setup_camera_object(bpy, scene, v)
+        scene.render.filepath = os.path.join(tmp, v.name + ".exr")
+        with quiet_stdout():  # Blender prints a status line per render tile to stdout
+            bpy.ops.render.render(write_still=True)
+        rgb_lin = _read_render_exr(scene.render.filepath)
+        depth = ray_cast_depth(tree, v)
+        os.remove(scene.render.filepath)
+        srgb = (linear_to_srgb(rgb_lin) * 255.0 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(out / "images" / f"{v.name}.png"), cv2.cvtColor(srgb, cv2.COLOR_RGB2BGR))
+        np.save(depth_path(out, v.name), depth.astype(np.float32))
+        images[v.name] = srgb
+        depths[v.name] = depth
+        bpy.data.objects.remove(obj)
+        if progress is not None:
+            progress(v.name)
+    os.rmdir(tmp)
+    pts, cols, counts = sparse_points_from_depth(mapping, [images[v.name] for v in mapping],
+                                                 [depths[v.name] for v in mapping], cfg.sparse_points, cfg.seed)
+    capture = Capture(views=views, points=pts, colors=cols, point_ids=np.arange(1, len(pts) + 1),
+                      observation_counts=counts, point_errors=np.zeros(len(pts)),
+                      source=str(out), image_dir=str(out))
+    write_capture_json(out / "capture.json", capture)
+    return capture

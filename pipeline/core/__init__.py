@@ -1,0 +1,1 @@
+"""bpy-free foundations: errors, camera maths, the capture data model, the config schema."""

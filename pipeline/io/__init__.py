@@ -1,0 +1,1 @@
+"""bpy-free readers and writers: COLMAP models, layered EXRs, datasets."""

@@ -1,0 +1,1 @@
+"""bpy-free orchestration: workspace, background jobs, command line, report, ablation, benchmark."""

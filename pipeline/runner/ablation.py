@@ -1,0 +1,180 @@
+"""The paper's ablation on one workspace: SCR modes x seeds on the same capture and novel views.
+
+base (mapping only), poa (all novel pixels), por (random novel pixels, as many as PoI keeps for the
+same seed), poi (the filter). Each run trains and evaluates in ``ablation/<mode>_s<seed>/`` and the
+table (mean and spread over seeds) goes to ``ablation/ablation.md`` and ``ablation.json``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..core.config import deep_merge
+from ..stages import _evaluate_job, _train_job, run_pipeline
+from .workspace import Workspace, write_json_atomic
+
+
+class _PrintReporter:
+    def __init__(self, workdir, label):
+        self.workdir = Path(workdir)
+        self.label = label
+        self._last = 0
+
+    def progress(self, step, total, **metrics):
+        if total and (step == total or step - self._last >= max(1, total // 10)):
+            self._last = step
+            extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())
+            print(f"  [{self.label}] {step}/{total} {extra}", flush=True)
+
+    def log(self, message):
+        print(f"  [{self.label}] {message}", flush=True)
+
+    def should_stop(self):
+        return False
+
+
+def _sub_workspace(ws: Workspace, name: str) -> Workspace:
+    sub = Workspace(ws.root / "ablation" / name)
+    for folder in ("capture", "gaussians", "novel"):
+        link = sub.root / folder
+        if not link.exists():
+            os.symlink(ws.root / folder, link)
+    return sub
+
+
+def run_ablation(workspace, cfg: dict, modes=("base", "poa", "por", "poi"), seeds=(0, 1, 2)) -> dict:
+    """Run the modes for each seed (the upstream stages run first when needed)."""
+    ws = Workspace(workspace)
+    run_pipeline(ws.root, cfg, ["capture", "gaussians", "sample", "render"])
+    order = [m for m in ("base", "poi", "por", "poa") if m in modes]  # por needs poi's count
+    if "poi" in order and refined_views(ws):  # refined renders exist: also PoI on the raw renders
+        order.append("poi_3dgs")
+    results = {}
+    for seed in seeds:
+        kept = None
+        for mode in order:
+            name = f"{mode}_s{seed}"
+            sub = _sub_workspace(ws, name)
+            scr = {"mode": "poi" if mode == "poi_3dgs" else mode, "seed": int(seed), "export_layers": False}
+            if mode == "poi_3dgs":
+                scr["use_refined"] = False
+            if mode == "por":
+                scr["por_count"] = kept
+            run_cfg = deep_merge(cfg, {"scr": scr})
+            done = sub.root / "result.json"
+            if done.is_file():
+                results[name] = json.loads(done.read_text())
+            else:
+                print(f"[ablation] {name}", flush=True)
+                train = _train_job(sub, run_cfg, _PrintReporter(sub.scr_dir, name))
+                summary = _evaluate_job(sub, run_cfg, _PrintReporter(sub.eval_dir, name))
+                results[name] = {"mode": mode, "seed": seed, "train": train, "eval": summary}
+                write_json_atomic(done, results[name])
+            if mode == "poi":
+                kept = results[name]["train"].get("poi_kept")
+    table = summarise(results)
+    paired = paired_differences(results)
+    write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table, "paired": paired})
+    md = ablation_markdown(table) + paired_markdown(paired)
+    (ws.root / "ablation" / "ablation.md").write_text(md)
+    print(md)
+    return table
+
+
+def refined_views(ws: Workspace) -> bool:
+    """Whether the novel-view EXRs carry a Refined layer (a refiner ran in the render stage)."""
+    from ..io.exr import read_header
+
+    files = sorted(ws.exr_dir.glob("*.exr"))
+    return bool(files) and any(c.startswith("Refined.") for c in read_header(files[0])["channels"])
+
+
+def summarise(results: dict) -> dict:
+    table = {}
+    for r in results.values():
+        table.setdefault(r["mode"], []).append(r)
+    out = {}
+    for mode, runs in table.items():
+        t = np.array([r["eval"]["median_translation_cm"] for r in runs], float)
+        a = np.array([r["eval"]["median_rotation_deg"] for r in runs], float)
+        rec = np.array([r["eval"].get("recall_5cm_5deg", np.nan) for r in runs], float)
+        out[mode] = {"seeds": len(runs), "t_cm_mean": float(t.mean()), "t_cm_std": float(t.std()),
+                     "r_deg_mean": float(a.mean()), "r_deg_std": float(a.std()),
+                     "recall_5cm5deg_mean": float(np.nanmean(rec)),
+                     "train_s_mean": float(np.mean([r["train"].get("seconds") or 0 for r in runs])),
+                     "poi_fraction": float(np.mean([r["train"].get("poi_fraction") or 0 for r in runs]))}
+    return out
+
+
+def paired_differences(results: dict, reference: str = "poi") -> dict:
+    """``reference`` against each other mode on the seeds both ran: the per-seed differences of the
+    median translation error (reference minus other, cm; negative = reference better), their mean
+    and sample sd, how many seeds the reference wins, and a two-sided paired t-test. Seeds differ in
+    head initialisation, sampling and (por) which pixels are drawn, while capture and novel views are
+    shared, so a paired test separates a mode's effect from the seed-to-seed spread."""
+    by_mode: dict[str, dict[int, float]] = {}
+    for r in results.values():
+        by_mode.setdefault(r["mode"], {})[int(r["seed"])] = float(r["eval"]["median_translation_cm"])
+    ref = by_mode.get(reference, {})
+    out = {}
+    for mode, runs in sorted(by_mode.items()):
+        seeds = sorted(set(ref) & set(runs))
+        if mode == reference or not seeds:
+            continue
+        d = np.array([ref[s] - runs[s] for s in seeds])
+        entry = {"reference": reference, "seeds": seeds, "differences_cm": d.tolist(),
+                 "mean_cm": float(d.mean()), "wins": int((d < 0).sum()), "ties": int((d == 0).sum())}
+        if len(d) >= 2:
+            sd = float(d.std(ddof=1))
+            entry["sd_cm"] = sd
+            if sd > 0:
+                t = float(d.mean() / (sd / math.sqrt(len(d))))
+                entry["t"] = t
+                entry["p_two_sided"] = student_t_two_sided_p(t, len(d) - 1)
+        out[mode] = entry
+    return out
+
+
+def student_t_two_sided_p(t: float, df: int, steps: int = 4000) -> float:
+    """P(|T| >= |t|) for Student's t with ``df`` degrees of freedom: Simpson's rule on the density
+    from 0 to |t| (no scipy in the pinned environment; accurate to ~1e-9 for the t of a few seeds)."""
+    t = abs(float(t))
+    if t == 0:
+        return 1.0
+    c = math.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
+    xs = np.linspace(0.0, t, 2 * steps + 1)
+    f = c * (1 + xs ** 2 / df) ** (-(df + 1) / 2)
+    h = t / (2 * steps)
+    half = h / 3 * (f[0] + f[-1] + 4 * f[1:-1:2].sum() + 2 * f[2:-1:2].sum())
+    return float(min(1.0, max(0.0, 1 - 2 * half)))
+
+
+def paired_markdown(paired: dict) -> str:
+    if not paired:
+        return ""
+    lines = ["", "| paired (median t, cm) | seeds | mean difference | sd | wins | t | p (two-sided) |",
+             "|---|---|---|---|---|---|---|"]
+    for mode, e in paired.items():
+        sd = f"{e['sd_cm']:.3f}" if "sd_cm" in e else "-"
+        t = f"{e['t']:.2f}" if "t" in e else "-"
+        p = f"{e['p_two_sided']:.3f}" if "p_two_sided" in e else "-"
+        lines.append(f"| {e['reference']} - {mode} | {len(e['seeds'])} | {e['mean_cm']:+.3f} | {sd} | "
+                     f"{e['wins']} of {len(e['seeds'])} | {t} | {p} |")
+    return "\n".join(lines) + "\n"
+
+
+def ablation_markdown(table: dict) -> str:
+    lines = ["| mode | seeds | median t (cm), mean ± sd | median R (deg), mean ± sd | recall 5cm/5deg | novel kept "
+             "| SCR training (s) |", "|---|---|---|---|---|---|---|"]
+    for mode in ("base", "poa", "por", "poi_3dgs", "poi"):
+        if mode in table:
+            r = table[mode]
+            label = {"poi_3dgs": "3dgs+poi", "poi": "poi" if "poi_3dgs" not in table else "dif+poi"}.get(mode, mode)
+            lines.append(f"| {label} | {r['seeds']} | {r['t_cm_mean']:.2f} ± {r['t_cm_std']:.2f} | "
+                         f"{r['r_deg_mean']:.2f} ± {r['r_deg_std']:.2f} | {100 * r['recall_5cm5deg_mean']:.1f} % | "
+                         f"{100 * r['poi_fraction']:.0f} % | {r.get('train_s_mean', 0):.0f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,204 @@
+"""Command line of the headless pipeline (``pipeline/run.py``).
+
+    blender -b -P pipeline/run.py -- <command> [options]
+    python pipeline/run.py <command> [options]          (bpy module)
+    python -m pipeline.run <command> [options]
+
+Commands: ``demo``, ``all``, one per stage (``capture``, ``gaussians``, ``sample``, ``render``,
+``train``, ``evaluate``, ``report``), ``status``, ``batch`` (many scenes), ``ablation`` (SCR modes x
+seeds), ``bench`` (stage times, peak memory and accuracy as JSON), ``inspect`` (EXR files).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..core.config import build_config, deep_merge
+from ..core.errors import PoIError
+
+
+def script_args(argv: list[str] | None = None) -> list[str]:
+    """The script's own arguments: after ``--`` under Blender, else everything after argv[0]."""
+    argv = list(sys.argv if argv is None else argv)
+    return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+
+
+# The demo command's own settings over the defaults (the demo room is small: SCR has time for a
+# longer schedule than on a real scene, and needs it: measured 87 cm at 1500, 31 cm at 5000).
+DEMO = {"scene": {"source": "demo", "name": "demo room"}, "scr": {"iterations": 5000}}
+# Reduced sizes for CI and quick looks (--small).
+SMALL_DEMO = {
+    "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
+    "gaussians": {"iterations": 300, "image_width": 96},
+    "novel": {"count": 8},
+    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}},
+}
+
+
+def _common(p: argparse.ArgumentParser, workspace_required: bool = True) -> None:
+    p.add_argument("--workspace", "-w", required=workspace_required, help="the scene's workspace folder")
+    p.add_argument("--config", "-c", help="TOML or JSON file with any of the options")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one option (repeatable), e.g. --set scr.mode=poa")
+    p.add_argument("--force", action="store_true", help="rerun stages even when they are up to date")
+    p.add_argument("--small", action="store_true", help="reduced sizes (quick check, CI)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ..stages import STAGE_NAMES
+
+    ap = argparse.ArgumentParser(prog="run.py", description="PoI pipeline: pixels of interest for SCR")
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("demo", help="render the embedded demo room and run the whole pipeline on it")
+    _common(p, workspace_required=False)
+    p = sub.add_parser("all", help="run every stage (finished ones are skipped)")
+    _common(p)
+    for name in STAGE_NAMES:
+        p = sub.add_parser(name, help=f"run the '{name}' stage only")
+        _common(p)
+    p = sub.add_parser("status", help="show what ran in a workspace")
+    p.add_argument("--workspace", "-w", required=True)
+    p = sub.add_parser("batch", help="run many scenes and collect their results into one table")
+    p.add_argument("scenes", help="TOML/JSON file: [[scene]] entries with name, config and/or set = [...]")
+    p.add_argument("--out", required=True, help="folder for the workspaces and the table")
+    p.add_argument("--force", action="store_true")
+    p = sub.add_parser("ablation", help="SCR modes x seeds on one workspace (base, poa, por, poi)")
+    _common(p)
+    p.add_argument("--modes", default="base,poa,por,poi")
+    p.add_argument("--seeds", default="0,1,2")
+    p = sub.add_parser("bench", help="time and memory per stage (demo and optionally a 7-Scenes folder)")
+    p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--workspace-root", default="bench_workspaces")
+    p.add_argument("--sevenscenes", default="", help="7-Scenes folder (e.g. ../shared/data/redkitchen)")
+    p.add_argument("--config", "-c", help="TOML or JSON options for the 7-Scenes scene (e.g. benchmarks/redkitchen.toml)")
+    p.add_argument("--small", action="store_true")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p = sub.add_parser("inspect", help="print the layers of layered EXR files")
+    p.add_argument("files", nargs="+")
+    return ap
+
+
+def config_from_args(args, extra: dict | None = None, use_workspace: bool = False) -> dict:
+    """Defaults <- the workspace's saved config (``use_workspace``: single-stage and ablation
+    commands go on with the settings the workspace was made with) <- config file <- ``extra``
+    (the command's own settings) <- ``--small`` <- ``--set``."""
+    small = SMALL_DEMO if getattr(args, "small", False) else {}
+    base = None
+    if use_workspace and getattr(args, "workspace", None):
+        saved = Path(args.workspace) / "config.json"
+        if saved.is_file():
+            base = json.loads(saved.read_text())
+    return build_config(getattr(args, "config", None), getattr(args, "overrides", []), deep_merge(extra or {}, small),
+                        base=base)
+
+
+def print_outputs(ws_root: Path) -> None:
+    from .workspace import Workspace
+
+    ws = Workspace(ws_root)
+    print("\nOutputs:")
+    for label, path in (("report", ws.report_dir / "report.md"), ("localisation", ws.eval_dir / "summary.json"),
+                        ("plots", ws.eval_dir), ("novel-view EXRs (with PoI layers)", ws.exr_dir),
+                        ("Gaussian model", ws.gaussians_ply), ("Blender scene", ws.blend_path),
+                        ("manifest", ws.manifest_path)):
+        if path.exists():
+            print(f"  {label:36s} {path}")
+
+
+def cmd_status(args) -> int:
+    from .workspace import Workspace
+
+    m = Workspace(args.workspace).read_manifest()
+    for name, e in m.get("stages", {}).items():
+        print(f"{name:10s} {e.get('status', '?'):8s} {e.get('seconds', 0):8.1f} s  {json.dumps(e.get('summary', {}))[:100]}")
+    return 0
+
+
+def cmd_batch(args) -> int:
+    from ..core.config import load_config_file
+    from .report import write_batch_table
+    from ..stages import run_pipeline
+
+    spec_path = Path(args.scenes)
+    try:
+        import tomllib
+
+        spec = tomllib.loads(spec_path.read_text()) if spec_path.suffix != ".json" else json.loads(spec_path.read_text())
+    except FileNotFoundError:
+        raise PoIError(f"{spec_path}: file not found") from None
+    scenes = spec.get("scene", [])
+    if not scenes:
+        raise PoIError(f"{spec_path}: no [[scene]] entries")
+    out = Path(args.out)
+    rows = []
+    for entry in scenes:
+        name = entry["name"]
+        cfg_file = entry.get("config")
+        if cfg_file and not Path(cfg_file).is_absolute():
+            cfg_file = str(spec_path.parent / cfg_file)
+        cfg = build_config(cfg_file, entry.get("set", []))
+        print(f"=== scene {name}")
+        t0 = time.perf_counter()
+        try:
+            run_pipeline(out / name, cfg, force=args.force)
+            status = "done"
+        except PoIError as exc:
+            print(f"scene {name} failed: {exc}", file=sys.stderr)
+            status = f"failed: {exc}"
+        rows.append({"scene": name, "workspace": str(out / name), "status": status,
+                     "seconds": round(time.perf_counter() - t0, 1)})
+    table = write_batch_table(out, rows)
+    print(f"\nresults table: {table}")
+    return 0 if all(r["status"] == "done" for r in rows) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(script_args(argv))
+    try:
+        return _dispatch(args)
+    except PoIError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args) -> int:
+    from ..stages import STAGE_NAMES, run_pipeline
+
+    if args.command == "status":
+        return cmd_status(args)
+    if args.command == "batch":
+        return cmd_batch(args)
+    if args.command == "inspect":
+        from ..io.exr import main as exr_main
+
+        return exr_main(["inspect", *args.files])
+    if args.command == "bench":
+        from .benchmark import run_benchmark
+
+        return run_benchmark(args)
+    if args.command == "ablation":
+        from .ablation import run_ablation
+
+        cfg = config_from_args(args, use_workspace=True)
+        run_ablation(args.workspace, cfg, modes=args.modes.split(","), seeds=[int(s) for s in args.seeds.split(",")])
+        return 0
+    if args.command == "demo":
+        ws = Path(args.workspace or "poi_demo")
+        cfg = config_from_args(args, DEMO)
+        t0 = time.perf_counter()
+        run_pipeline(ws, cfg, force=args.force)
+        print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
+        print_outputs(ws)
+        return 0
+    # `all` starts from the defaults (a config describes the whole run); one stage goes on with the
+    # settings the workspace was made with.
+    cfg = config_from_args(args, use_workspace=args.command != "all")
+    stages = None if args.command == "all" else [args.command]
+    assert stages is None or stages[0] in STAGE_NAMES
+    run_pipeline(args.workspace, cfg, stages, force=args.force)
+    if args.command in ("all", "report"):
+        print_outputs(Path(args.workspace))
+    return 0

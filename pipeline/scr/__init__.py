@@ -1,0 +1,1 @@
+"""bpy-free scene coordinate regression: encoder, head, buffer, loss, PoI filter, training, localisation, evaluation."""

@@ -1,0 +1,244 @@
+"""Training buffer of frozen features for scene coordinate regression (bpy-free, torch).
+
+Each entry: a feature vector, its target pixel (centre of its 8x8 cell, COLMAP convention), the
+buffer frame it came from (one augmented copy of a mapping image, or one novel view) and whether
+it is novel. Frames keep their (augmented) intrinsics and world-to-camera pose.
+
+* Mapping images: ACE's augmentation per pass (scale ``U[1/s, s]``, in-plane rotation
+  ``U[-r, r]`` about the principal point with the pose rotated to match, brightness/contrast
+  jitter), then ``samples_per_image`` cells drawn uniformly with replacement among valid cells.
+* Novel views (:class:`ViewImage` with ``view.kind == "novel"``): not augmented, so every entry
+  maps back to ``(view, cell)``; cells whose mean accumulated opacity is below
+  ``alpha_threshold`` are invalid from the start; each valid cell enters with Bernoulli
+  probability ``novel_keep_probability`` (0.5), at most once.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..core.camera import PinholeCamera
+from ..core.capture import View
+from .encoder import STRIDE, cell_centres, encode, resize_for_encoder, to_gray
+from ..core.errors import InputError
+
+
+@dataclass
+class ViewImage:
+    """A view with its pixels in memory: ``rgb (H, W, 3)`` uint8 or float in [0, 1], and an
+    optional ``valid (H, W)`` array (bool, or accumulated opacity in [0, 1])."""
+
+    view: View
+    rgb: np.ndarray
+    valid: np.ndarray | None = None
+
+
+@dataclass
+class BufferConfig:
+    image_height: int = 480
+    samples_per_image: int = 1024
+    # Augmented copies of each mapping image. 0 = auto: enough passes for ~target_entries mapping
+    # entries, between 1 and max_passes (ACE fills its buffer by looping over the images; a small
+    # capture seen at one random scale per image does not localise un-augmented queries).
+    passes: int = 0
+    target_entries: int = 300_000
+    max_passes: int = 16
+    aug_scale: float = 1.5
+    aug_rotation_deg: float = 15.0
+    aug_brightness: float = 0.1
+    aug_contrast: float = 0.1
+    novel_keep_probability: float = 0.5
+    alpha_threshold: float = 0.5
+    autocast: bool = True
+
+
+@dataclass
+class FeatureBuffer:
+    features: torch.Tensor          # (N, C) float16
+    pixels: torch.Tensor            # (N, 2) float32 target pixel in the frame's image
+    frame: torch.Tensor             # (N,) int64 index into frame_*
+    is_novel: torch.Tensor          # (N,) bool
+    cell: torch.Tensor              # (N, 2) int32 (row, col) in the frame's feature grid
+    frame_K: torch.Tensor           # (F, 3, 3) float32
+    frame_R: torch.Tensor           # (F, 3, 3) float32
+    frame_t: torch.Tensor           # (F, 3) float32
+    frame_view: torch.Tensor        # (F,) int64: index of the source view (mapping first, then novel)
+    frame_novel: torch.Tensor       # (F,) bool
+    view_names: list = field(default_factory=list)
+    novel_grids: dict = field(default_factory=dict)  # novel view index -> (h, w) of its feature grid
+    mean: tuple = (0.0, 0.0, 0.0)
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    def state(self) -> dict:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_state(cls, state: dict) -> "FeatureBuffer":
+        return cls(**state)
+
+
+def mean_camera_centre(views) -> np.ndarray:
+    if not views:
+        raise InputError("mapping views", "no mapping views given")
+    return np.mean([v.centre for v in views], axis=0)
+
+
+def augment(gray: np.ndarray, camera: PinholeCamera, R: np.ndarray, t: np.ndarray, height: int,
+            scale: float = 1.0, angle_deg: float = 0.0, valid: np.ndarray | None = None):
+    """Resize to ``height * scale`` rows (multiple of 8) and rotate in-plane by ``angle_deg`` about
+    the principal point. Returns ``(gray, valid, camera, R, t)`` of the augmented image: a world
+    point projects in the augmented image where its content moved to (exact for fx = fy)."""
+    import cv2
+
+    h = max(STRIDE, int(round(height * scale / STRIDE)) * STRIDE)
+    w = max(STRIDE, int(round(camera.width * h / camera.height / STRIDE)) * STRIDE)
+    cam = camera.scaled(w, h)
+    out = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA if h < gray.shape[0] else cv2.INTER_LINEAR)
+    mask = np.ones((h, w), np.float32) if valid is None else cv2.resize(
+        np.asarray(valid, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+    R2, t2 = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    if angle_deg:
+        a = math.radians(angle_deg)
+        c, s = math.cos(a), math.sin(a)
+        px, py = cam.cx - 0.5, cam.cy - 0.5  # OpenCV pixel centres on integers
+        M = np.array([[c, -s, px - c * px + s * py], [s, c, py - s * px - c * py]])
+        out = cv2.warpAffine(out, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mask = cv2.warpAffine(mask, M, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R2, t2 = Rz @ R2, Rz @ t2
+    return out, mask, cam, R2, t2
+
+
+def cell_validity(mask: np.ndarray, threshold: float) -> np.ndarray:
+    """``(H/8, W/8)`` bool: the mean of ``mask`` over each cell is at least ``threshold``."""
+    H, W = mask.shape
+    m = np.asarray(mask, np.float32).reshape(H // STRIDE, STRIDE, W // STRIDE, STRIDE).mean(axis=(1, 3))
+    return m >= threshold
+
+
+def _pixels_of(item, image_root):
+    if isinstance(item, ViewImage):
+        return item.view, item.rgb, item.valid
+    from pathlib import Path
+
+    from ..io.datasets import load_rgb
+
+    if item.image_path is None:
+        raise InputError(item.name, "view has no image file and no pixels")
+    p = Path(item.image_path)
+    if not p.is_absolute() and image_root:
+        p = Path(image_root) / p
+    return item, load_rgb(p), None
+
+
+def resolved_passes(cfg: BufferConfig, n_mapping: int) -> int:
+    """The number of augmented passes over ``n_mapping`` images (``cfg.passes``, or auto when 0)."""
+    if cfg.passes > 0:
+        return int(cfg.passes)
+    if cfg.aug_scale <= 1.0 and not cfg.aug_rotation_deg:
+        return 1  # without geometric augmentation more passes would only repeat the same cells
+    per_pass = max(1, n_mapping * cfg.samples_per_image)
+    return int(min(cfg.max_passes, max(1, math.ceil(cfg.target_entries / per_pass))))
+
+
+def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None, seed: int = 0,
+                 image_root=None, device: str = "cpu", progress=None) -> FeatureBuffer:
+    """Encode mapping images (View with a file, or ViewImage) and novel views (ViewImage) into a buffer.
+
+    ``progress(done, total)`` is called after each image.
+    """
+    cfg = config or BufferConfig()
+    mapping, novel = list(mapping), list(novel)
+    if not mapping:
+        raise InputError("mapping views", "no mapping views given")
+    rng = np.random.default_rng(seed)
+    mean = mean_camera_centre([m.view if isinstance(m, ViewImage) else m for m in mapping])
+    feats, pix, frame, novel_flag, cells = [], [], [], [], []
+    fK, fR, ft, fview, fnovel, names, grids = [], [], [], [], [], [], {}
+    passes = resolved_passes(cfg, len(mapping))
+    total = len(mapping) * passes + len(novel)
+    done = 0
+
+    def add_frame(cam, R, t, view_index, is_novel):
+        fK.append(cam.K), fR.append(R), ft.append(t), fview.append(view_index), fnovel.append(is_novel)
+        return len(fK) - 1
+
+    for p in range(passes):
+        for vi, item in enumerate(mapping):
+            view, rgb, valid = _pixels_of(item, image_root)
+            if p == 0:
+                names.append(view.name)
+            gray, cam = resize_for_encoder(rgb, view.camera, view.camera.height, source=view.name)
+            if valid is not None:
+                valid = np.asarray(valid, np.float32)
+                if valid.shape != gray.shape:
+                    raise InputError(view.name, f"validity mask {valid.shape} differs from image {gray.shape}")
+            scale = math.exp(rng.uniform(-math.log(cfg.aug_scale), math.log(cfg.aug_scale))) if cfg.aug_scale > 1 else 1.0
+            angle = rng.uniform(-cfg.aug_rotation_deg, cfg.aug_rotation_deg) if cfg.aug_rotation_deg else 0.0
+            g, mask, acam, aR, at = augment(gray, cam, view.R, view.t, cfg.image_height, scale, angle, valid)
+            b = rng.uniform(1 - cfg.aug_brightness, 1 + cfg.aug_brightness)
+            c = rng.uniform(1 - cfg.aug_contrast, 1 + cfg.aug_contrast)
+            g = g * b
+            g = np.clip((g - g.mean()) * c + g.mean(), 0.0, 1.0).astype(np.float32)
+            f = encode(encoder, g, device, cfg.autocast, source=view.name)
+            ok = cell_validity(mask, 1.0)
+            rows, cols = np.nonzero(ok)
+            if len(rows) == 0:
+                continue
+            pick = rng.integers(0, len(rows), cfg.samples_per_image)
+            r, cl = rows[pick], cols[pick]
+            fi = add_frame(acam, aR, at, vi, False)
+            feats.append(f[:, r, cl].T.half().cpu())
+            pix.append(np.stack([cl * STRIDE + STRIDE / 2.0, r * STRIDE + STRIDE / 2.0], 1))
+            frame.append(np.full(len(r), fi)), novel_flag.append(np.zeros(len(r), bool))
+            cells.append(np.stack([r, cl], 1))
+            done += 1
+            if progress:
+                progress(done, total)
+
+    for ni, item in enumerate(novel):
+        if not isinstance(item, ViewImage):
+            raise InputError(getattr(item, "name", "novel view"), "novel views need their pixels (ViewImage)")
+        view = item.view
+        vi = len(mapping) + ni
+        names.append(view.name)
+        gray, cam = resize_for_encoder(item.rgb, view.camera, cfg.image_height, source=view.name)
+        alpha = np.ones(np.asarray(item.rgb).shape[:2], np.float32) if item.valid is None else np.asarray(item.valid, np.float32)
+        if alpha.shape != np.asarray(item.rgb).shape[:2]:
+            raise InputError(view.name, f"alpha {alpha.shape} differs from image {np.asarray(item.rgb).shape[:2]}")
+        import cv2
+
+        alpha = cv2.resize(alpha, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_AREA)
+        f = encode(encoder, gray, device, cfg.autocast, source=view.name)
+        ok = cell_validity(alpha, cfg.alpha_threshold) & (rng.random(f.shape[1:]) < cfg.novel_keep_probability)
+        grids[vi] = tuple(f.shape[1:])
+        rows, cols = np.nonzero(ok)
+        fi = add_frame(cam, view.R, view.t, vi, True)
+        feats.append(f[:, rows, cols].T.half().cpu())
+        pix.append(np.stack([cols * STRIDE + STRIDE / 2.0, rows * STRIDE + STRIDE / 2.0], 1))
+        frame.append(np.full(len(rows), fi)), novel_flag.append(np.ones(len(rows), bool))
+        cells.append(np.stack([rows, cols], 1))
+        done += 1
+        if progress:
+            progress(done, total)
+
+    if not feats:
+        raise InputError("mapping views", "no valid pixels in any mapping image")
+    return FeatureBuffer(
+        features=torch.cat(feats).contiguous(),
+        pixels=torch.from_numpy(np.concatenate(pix).astype(np.float32)),
+        frame=torch.from_numpy(np.concatenate(frame).astype(np.int64)),
+        is_novel=torch.from_numpy(np.concatenate(novel_flag)),
+        cell=torch.from_numpy(np.concatenate(cells).astype(np.int32)),
+        frame_K=torch.tensor(np.array(fK), dtype=torch.float32),
+        frame_R=torch.tensor(np.array(fR), dtype=torch.float32),
+        frame_t=torch.tensor(np.array(ft), dtype=torch.float32),
+        frame_view=torch.tensor(fview, dtype=torch.int64),
+        frame_novel=torch.tensor(fnovel, dtype=torch.bool),
+        view_names=names, novel_grids=grids, mean=tuple(float(x) for x in mean),
+    )

@@ -1,0 +1,414 @@
+"""Training of the scene coordinate regression head with the PoI filter (bpy-free, torch).
+
+Plain API: :func:`train_scr` (tests, run.py). Background jobs: :func:`run_job`. Distributed: run
+``python -m torch.distributed.run --nproc_per_node=N -m pipeline.scr.train CONFIG.json``; every
+rank draws the same global batch and trains on its slice, DistributedDataParallel averages the
+gradients (gloo on CPU, nccl on CUDA), so the result matches a single process up to float
+summation order.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..core.config import DEFAULTS
+from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
+from ..core.errors import InputError
+from .poi_filter import MODES, PoIFilter
+from .buffer import BufferConfig, FeatureBuffer, ViewImage, build_buffer, resolved_passes
+from .head import SCRHead, head_state
+from .loss import ace_loss, circle_tau, novel_weight, reprojection
+
+
+@dataclass
+class SCRConfig:
+    mode: str = "base"
+    encoder: str = "xfeat"
+    encoder_weights: str | None = None
+    buffer: BufferConfig = field(default_factory=BufferConfig)
+    head_width: int = 256
+    head_blocks: int = 1
+    iterations: int = DEFAULTS["scr"]["iterations"]
+    batch_size: int = 5120
+    lr_max: float = 0.005
+    weight_decay: float = 0.01
+    tau_start: float = 50.0
+    tau_end: float = 1.0
+    w_max: float = 1.0
+    w_min: float = 0.01
+    tau_r: float = 10.0
+    # The gate opens at the first iteration past warmup_fraction * iterations at which the mapping
+    # pixels' median reprojection error (running average over batches) is below tau_r: before that
+    # the head cannot tell a bad novel pixel from its own error, and a gate opened on a fixed
+    # iteration rejects every novel pixel on short schedules. It opens at gate_latest_fraction at
+    # the latest (and says so) when the mapping error never gets there.
+    warmup_fraction: float = 0.3
+    gate_latest_fraction: float = 0.8
+    # poi: True keeps novel pixels out of training until the gate opens (they are first judged by a
+    # head trained on mapping pixels only); False, the paper's way, trains them from the start
+    hold_novel_until_gate: bool = False
+    por_count: int | None = None
+    seed: int = 0
+    autocast: bool = True
+    checkpoint_every: int = 500
+    report_every: int = 50
+    device: str = "cpu"
+    threads: int = 2
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SCRConfig":
+        d = dict(d or {})
+        buf = d.pop("buffer", {}) or {}
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        bnames = {f.name for f in dataclasses.fields(BufferConfig)}
+        if unknown or set(buf) - bnames:
+            raise InputError("config", f"unknown settings {sorted(unknown | (set(buf) - bnames))}")
+        cfg = cls(buffer=buf if isinstance(buf, BufferConfig) else BufferConfig(**buf), **d)
+        if cfg.mode not in MODES:
+            raise InputError("config", f"mode must be one of {MODES}, not {cfg.mode!r}")
+        return cfg
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class SCRResult:
+    status: str
+    head: SCRHead | None
+    iterations: int
+    history: list
+    novel_total: int = 0
+    poi_kept: int = 0
+    novel_exports: list = field(default_factory=list)  # per novel view: name, mask, error, coords
+    buffer_size: int = 0
+    seconds: float = 0.0
+    gate_opened_at: int | None = None  # iteration at which the PoI gate opened (poi mode)
+
+    @property
+    def poi_fraction(self) -> float:
+        return self.poi_kept / self.novel_total if self.novel_total else 0.0
+
+
+class _NullReporter:
+    workdir = None
+
+    def progress(self, step, total, **metrics):
+        pass
+
+    def log(self, message):
+        pass
+
+    def should_stop(self):
+        return False
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _config_key(cfg: SCRConfig, names) -> str:
+    d = cfg.to_dict()
+    for k in ("checkpoint_every", "report_every", "threads"):
+        d.pop(k)
+    return hashlib.sha256(json.dumps([d, list(names)], sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _dist():
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available():
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        return dist, dist.get_rank(), dist.get_world_size()
+    return None, 0, 1
+
+
+def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
+              encoder=None, buffer: FeatureBuffer | None = None, observer=None) -> SCRResult:
+    """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
+    novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
+    kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
+    is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
+    measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py)."""
+    cfg = config if isinstance(config, SCRConfig) else SCRConfig.from_dict(config)
+    reporter = reporter or _NullReporter()
+    workdir = Path(workdir) if workdir is not None else (Path(reporter.workdir) if getattr(reporter, "workdir", None) else None)
+    dist, rank, world = _dist()
+    torch.set_num_threads(max(1, cfg.threads))
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    novel_views = list(novel_views)
+    if cfg.mode != "base" and not novel_views:
+        raise InputError("novel views", f"mode {cfg.mode!r} needs novel views, none were given")
+    names = [getattr(v, "view", v).name for v in list(mapping_views) + novel_views]
+    key = _config_key(cfg, names)
+    t0 = time.time()
+    if workdir is not None:
+        workdir.mkdir(parents=True, exist_ok=True)
+    buffer_path = workdir / f"buffer-{key}.pt" if workdir is not None else None
+    if encoder is None and (buffer is None or novel_views):
+        encoder = load_encoder(cfg.encoder, cfg.encoder_weights, cfg.device)
+    if buffer is None and buffer_path is not None and buffer_path.is_file():
+        buffer = FeatureBuffer.from_state(torch.load(buffer_path, weights_only=False))
+        reporter.log(f"loaded feature buffer {buffer_path.name} ({len(buffer)} entries)")
+    if buffer is None:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(mapping_views) * resolved_passes(cfg.buffer, len(mapping_views)) + len(novel_views), desc="encoding",
+                   disable=rank != 0, leave=False)
+        buffer = build_buffer(encoder, mapping_views, novel_views, cfg.buffer, seed=cfg.seed, image_root=image_root,
+                              device=cfg.device, progress=lambda d, t: bar.update(1))
+        bar.close()
+        if buffer_path is not None and rank == 0:
+            _atomic_torch_save(buffer.state(), buffer_path)
+        reporter.log(f"feature buffer: {len(buffer)} entries ({int(buffer.is_novel.sum())} novel)")
+
+    earliest = int(cfg.warmup_fraction * cfg.iterations)
+    latest = max(earliest, int(cfg.gate_latest_fraction * cfg.iterations))
+    # the gate's opening iteration is decided during training (filt.warmup = "not yet" until then)
+    filt = PoIFilter(buffer.is_novel, cfg.mode, cfg.tau_r, cfg.iterations + 1, cfg.por_count, cfg.seed,
+                     hold_until_gate=cfg.hold_novel_until_gate)
+    mapping_median = float("inf")  # running average of the batches' median mapping error (px)
+    head = SCRHead(buffer.features.shape[1], cfg.head_width, cfg.head_blocks, buffer.mean).to(device)
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_max / 25, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr_max, total_steps=cfg.iterations + 1,
+                                                cycle_momentum=False)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    history, start = [], 0
+    ckpt_path = workdir / f"checkpoint-{key}.pt" if workdir is not None else None
+    if ckpt_path is not None and ckpt_path.is_file():
+        ck = torch.load(ckpt_path, weights_only=False)
+        head.load_state_dict(ck["head"]), opt.load_state_dict(ck["optimizer"]), sched.load_state_dict(ck["scheduler"])
+        gen.set_state(ck["generator"]), filt.load_state(ck["filter"])
+        history, start = ck["history"], ck["iteration"]
+        mapping_median = ck.get("mapping_median", mapping_median)
+        reporter.log(f"resumed from iteration {start}")
+    model = head
+    if dist is not None:
+        model = torch.nn.parallel.DistributedDataParallel(head)
+
+    def save_checkpoint(it):
+        if ckpt_path is not None and rank == 0:
+            _atomic_torch_save({"iteration": it, "head": head.state_dict(), "optimizer": opt.state_dict(),
+                                "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                                "filter": filt.state(), "history": history, "mapping_median": mapping_median},
+                               ckpt_path)
+
+    feats, pixels, frames = buffer.features, buffer.pixels, buffer.frame
+    K, R, T = buffer.frame_K, buffer.frame_R, buffer.frame_t
+    share = cfg.batch_size // world
+    dev_type = "cuda" if device.type == "cuda" else "cpu"
+    amp_dtype = torch.float16 if dev_type == "cuda" else torch.bfloat16
+    scaler = torch.amp.GradScaler("cuda") if (dev_type == "cuda" and cfg.autocast) else None
+    N = cfg.iterations
+    head.train()
+    for it in range(start, N):
+        if reporter.should_stop():
+            save_checkpoint(it)
+            reporter.log(f"cancelled at iteration {it}; checkpoint saved")
+            return SCRResult("cancelled", head, it, history, filt.novel_total, filt.novel_kept,
+                             buffer_size=len(buffer), seconds=time.time() - t0)
+        active = filt.active_indices(it)
+        batch = active[torch.randint(len(active), (cfg.batch_size,), generator=gen)]
+        mine = batch[rank * share:(rank + 1) * share]
+        fr = frames[mine]
+        x = feats[mine].to(device).float()
+        with torch.autocast(dev_type, dtype=amp_dtype, enabled=cfg.autocast):
+            coords = model(x)
+        novel = buffer.is_novel[mine].to(device)
+        w_novel = novel_weight(it, N, cfg.w_max, cfg.w_min)
+        weights = torch.where(novel, torch.full_like(novel, w_novel, dtype=torch.float32),
+                              torch.ones_like(novel, dtype=torch.float32))
+        loss, err, valid = ace_loss(coords.float(), pixels[mine].to(device), K[fr].to(device), R[fr].to(device),
+                                    T[fr].to(device), circle_tau(it, N, cfg.tau_start, cfg.tau_end), weights)
+        if observer is not None:
+            observer(it, err.detach().float().cpu(), valid.cpu(), novel.cpu())
+        opt.zero_grad(set_to_none=True)
+        if scaler is not None:
+            scaler.scale(loss).backward(), scaler.step(opt), scaler.update()
+        else:
+            loss.backward()
+            opt.step()
+        sched.step()
+        with torch.no_grad():
+            m_err = err[~novel]
+            if len(m_err):
+                med = float(m_err.median())
+                mapping_median = med if not np.isfinite(mapping_median) else 0.9 * mapping_median + 0.1 * med
+        if filt.filtering and filt.warmup > it and it >= earliest and (mapping_median < cfg.tau_r or it >= latest):
+            filt.warmup = it
+            reporter.log(f"PoI gate opens at iteration {it}: mapping median error {mapping_median:.1f} px"
+                         + ("" if mapping_median < cfg.tau_r else
+                            f", still above tau_r = {cfg.tau_r:g} px (the head is undertrained: "
+                            "consider more iterations or a larger tau_r)"))
+        if filt.filtering and it >= filt.warmup:
+            filt.update(mine, err.cpu(), valid.cpu(), it)
+            if dist is not None:
+                a = filt.active.to(torch.int32)
+                dist.all_reduce(a, op=dist.ReduceOp.MIN)
+                filt.merge(a.bool(), it)
+        if (it + 1) % cfg.report_every == 0 or it + 1 == N:
+            with torch.no_grad():
+                stats = dict(loss=float(loss), poi_fraction=filt.poi_fraction,
+                             median_error_px=float(m_err.median()) if len(m_err) else float("nan"),
+                             inlier_fraction=float((m_err < 10).float().mean()) if len(m_err) else float("nan"))
+            history.append({"iteration": it + 1, **stats})
+            reporter.progress(it + 1, N, **stats)
+        if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0 and it + 1 < N:
+            save_checkpoint(it + 1)
+    head.eval()
+    exports = export_novel_views(head, encoder, buffer, filt, novel_views, cfg) if novel_views else []
+    if workdir is not None and rank == 0:
+        _atomic_torch_save({**head_state(head), "scr_config": cfg.to_dict()}, workdir / "head.pt")
+        save_checkpoint(N)
+    return SCRResult("finished", head, N, history, filt.novel_total, filt.novel_kept, exports,
+                     len(buffer), time.time() - t0, filt.warmup if filt.filtering and filt.warmup <= N else None)
+
+
+@torch.no_grad()
+def export_novel_views(head, encoder, buffer, filt, novel_views, cfg) -> list:
+    """Per novel view at feature resolution: ``mask (h, w)`` bool (final PoI set), ``sampled (h, w)``
+    bool (cells that entered training: mask & ~sampled never happens), ``error (h, w)``
+    reprojection error in working-resolution px and ``coords (h, w, 3)`` predicted scene
+    coordinates (NaN where the view's opacity marks a cell invalid)."""
+    from .buffer import cell_validity
+    import cv2
+
+    masks = filt.masks(buffer)
+    sampled = filt.masks(buffer, only_kept=False)
+    first_novel = len(buffer.view_names) - len(novel_views)
+    out = []
+    for ni, item in enumerate(novel_views):
+        view = item.view
+        gray, cam = resize_for_encoder(item.rgb, view.camera, cfg.buffer.image_height, source=view.name)
+        f = encode(encoder, gray, cfg.device, cfg.autocast, source=view.name)
+        coords = head.predict_dense(f.to(next(head.parameters()).device)).float().cpu()
+        h, w = coords.shape[:2]
+        pix = torch.from_numpy(cell_centres(h, w).reshape(-1, 2).astype(np.float32))
+        n = len(pix)
+        Kt = torch.tensor(cam.K, dtype=torch.float32).expand(n, 3, 3)
+        Rt = torch.tensor(view.R, dtype=torch.float32).expand(n, 3, 3)
+        tt = torch.tensor(view.t, dtype=torch.float32).expand(n, 3)
+        _, err, valid = reprojection(coords.reshape(-1, 3), pix, Kt, Rt, tt)
+        err = torch.where(valid, err, torch.full_like(err, float("inf"))).reshape(h, w).numpy()
+        alpha = np.ones(gray.shape, np.float32) if item.valid is None else cv2.resize(
+            np.asarray(item.valid, np.float32), (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_AREA)
+        ok = cell_validity(alpha, cfg.buffer.alpha_threshold)
+        c = coords.numpy().astype(np.float32)
+        c[~ok] = np.nan
+        err = err.astype(np.float32)
+        err[~ok] = np.nan
+        out.append({"name": view.name, "mask": masks.get(first_novel + ni, np.zeros((h, w), bool)),
+                    "sampled": sampled.get(first_novel + ni, np.zeros((h, w), bool)),
+                    "error": err, "coords": c})
+    return out
+
+
+def _novel_from_folder(folder) -> list:
+    """Novel views stored as ``*.npz`` (rgb, alpha, K (3x3), R, t, width, height) -- interim format."""
+    from ..core.camera import PinholeCamera
+    from ..core.capture import View
+
+    folder = Path(folder)
+    files = sorted(folder.glob("*.npz")) if folder.is_dir() else []
+    if not files:
+        raise InputError(folder, "no novel views (*.npz) found")
+    out = []
+    for p in files:
+        with np.load(p) as z:
+            try:
+                rgb, K = z["rgb"], z["K"]
+                cam = PinholeCamera(rgb.shape[1], rgb.shape[0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+                out.append(ViewImage(View(p.stem, cam, z["R"], z["t"], kind="novel"), rgb,
+                                     z["alpha"] if "alpha" in z else None))
+            except KeyError as exc:
+                raise InputError(p, f"novel view lacks array {exc}") from None
+    return out
+
+
+def run_job(params: dict, reporter) -> dict:
+    """Job entry point. ``params``: the mapping capture as ``"capture": capture.json`` (its
+    mapping views; see ``capture.write_capture_json``) or ``"dataset_7scenes": folder`` with
+    optional ``"mapping_frames": [..]``; optional ``"novel_views"``: folder of ``*.npz`` (rgb,
+    alpha, K, R, t); ``"config"``: SCRConfig settings. Writes ``head.pt``, checkpoints and
+    ``poi/<view>.npz`` (mask, sampled, error, coords) under ``reporter.workdir``."""
+    from ..core.capture import read_capture_json
+    from ..io.datasets import load_7scenes
+
+    cfg = SCRConfig.from_dict(params.get("config"))
+    if params.get("capture"):
+        capture = read_capture_json(params["capture"])
+        mapping = capture.views_of_kind("mapping")
+        if not mapping:
+            raise InputError(params["capture"], "no mapping views in this capture")
+    elif params.get("dataset_7scenes"):
+        capture = load_7scenes(params["dataset_7scenes"], params.get("mapping_frames"))
+        mapping = capture.views
+    else:
+        raise InputError("params", "missing 'capture' (capture.json) or 'dataset_7scenes' (folder)")
+    novel = _novel_from_folder(params["novel_views"]) if params.get("novel_views") else []
+    result = train_scr(cfg, mapping, novel, workdir=reporter.workdir, reporter=reporter,
+                       image_root=capture.image_dir)
+    if result.status == "cancelled":
+        return {"status": "cancelled", "iteration": result.iterations}
+    workdir = Path(reporter.workdir)
+    out = workdir / "poi"
+    out.mkdir(exist_ok=True)
+    for e in result.novel_exports:
+        tmp = out / f".{e['name']}.tmp.npz"
+        np.savez_compressed(tmp, mask=e["mask"], sampled=e["sampled"], error=e["error"], coords=e["coords"])
+        os.replace(tmp, out / f"{e['name']}.npz")
+    return {"status": "finished", "head": str(workdir / "head.pt"), "iterations": result.iterations,
+            "poi_kept": result.poi_kept, "novel_total": result.novel_total, "poi_fraction": result.poi_fraction,
+            "final_loss": result.history[-1]["loss"] if result.history else None, "seconds": result.seconds,
+            "poi_exports": str(out)}
+
+
+def _main(argv=None) -> int:
+    """``python -m pipeline.scr.train SPEC.json``: SPEC is ``{"config": .., "mapping": [ViewImage npz..]}``
+    used by the distributed test and by torchrun jobs; writes ``head.pt`` to SPEC["workdir"]."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    spec = json.loads(Path(args[0]).read_text())
+
+    class _Rep(_NullReporter):
+        workdir = Path(spec["workdir"])
+
+    if "dataset_7scenes" in spec or "capture" in spec:
+        run_job(spec, _Rep())
+        return 0
+    from ..core.camera import PinholeCamera
+    from ..core.capture import View
+
+    def load(p, kind):
+        z = np.load(p)
+        K = z["K"]
+        cam = PinholeCamera(z["rgb"].shape[1], z["rgb"].shape[0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        return ViewImage(View(Path(p).stem, cam, z["R"], z["t"], kind=kind), z["rgb"], z["alpha"] if "alpha" in z else None)
+
+    mapping = [load(p, "mapping") for p in spec["mapping"]]
+    novel = [load(p, "novel") for p in spec.get("novel", [])]
+    train_scr(spec["config"], mapping, novel, workdir=spec["workdir"])
+    _, rank, _ = _dist()
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,1 @@
+"""bpy-free novel views: pose sampling, Fisher next-best-view, refiners."""

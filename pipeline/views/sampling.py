@@ -1,0 +1,416 @@
+"""Novel camera poses for augmentation: sampling strategies and the constraints they obey (bpy-free).
+
+Two strategies (see ../shared/notes/method.md):
+
+* ``"neighbourhood"`` (dense captures): new poses between nearest neighbours of a pose set
+  (the mapping poses by default, or any user-given set such as a planned route) in pose space --
+  centre lerp + rotation slerp -- then perturbed in position and orientation within bounds.
+* ``"fisher"`` (sparse captures): candidates from the neighbourhood sampler with wider bounds,
+  picked greedily by FisherRF's expected information gain (:mod:`.fisher`, needs torch and a
+  Gaussian model).
+
+Every strategy keeps only poses that pass :class:`ViewConstraints`: camera centre inside a box
+(camera-centre box plus a margin, or a user box), a minimum distance to the geometry in view
+(sparse-point depth, or rendered depth with a model), and a minimum coverage (the share of the
+image the model covers -- mean accumulated opacity -- or, without a model, the share of a coarse
+image grid that sparse points fall into). Results are deterministic for a given seed.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..core.camera import PinholeCamera, matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix
+from ..core.capture import Capture, View
+from ..core.config import DEFAULTS
+from ..core.errors import InputError
+
+STRATEGIES = ("neighbourhood", "fisher")
+NOVEL_NAME_FORMAT = "novel_{:05d}"
+COVERAGE_GRID = 8  # cells per image side for the sparse-point coverage estimate
+
+
+# ---------------------------------------------------------------- settings
+
+@dataclass
+class SamplingSettings:
+    """What the sampler is asked for; the add-on and ``pipeline/run.py`` fill the same fields.
+
+    Distances are in scene units (metres for 7-Scenes), angles in degrees.
+    """
+
+    # the defaults a user meets in the add-on's panel and in ``run.py`` alike (pipeline.core.config)
+    strategy: str = DEFAULTS["novel"]["strategy"]
+    count: int = DEFAULTS["novel"]["count"]
+    seed: int = DEFAULTS["novel"]["seed"]
+    # neighbourhood: interpolate between each anchor and one of its k nearest neighbours in pose
+    # space (distance = |dc| + rotation_weight * angle in radians), then perturb.
+    neighbours: int = 4
+    rotation_weight: float = 0.5
+    max_translation: float = DEFAULTS["novel"]["max_translation"]
+    max_rotation_deg: float = DEFAULTS["novel"]["max_rotation_deg"]
+    # bounds: camera-centre box of the anchors grown by ``margin`` unless a user box is given.
+    margin: float = 0.25
+    box_min: tuple | None = None
+    box_max: tuple | None = None
+    # geometry: nearest depth in view at least this; coverage at least this share of the image.
+    min_distance: float = 0.10
+    min_coverage: float = 0.25
+    # fisher: candidate pool (drawn with ``candidate_spread`` times the perturbation bounds),
+    # render size (long side) and random +-1 probes per candidate.
+    candidates: int = 200
+    candidate_spread: float = 2.0
+    fisher_resolution: int = 64
+    fisher_probes: int = 2
+    fisher_lambda: float = 1e-6
+    # rejection sampling: give up after count * this many rejected tries.
+    max_tries_per_view: int = 50
+
+    def validate(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise InputError("settings", f"strategy must be one of {STRATEGIES}, not {self.strategy!r}")
+        if self.count < 1:
+            raise InputError("settings", f"count must be at least 1, not {self.count}")
+        for name in ("max_translation", "max_rotation_deg", "margin", "min_distance", "rotation_weight"):
+            if getattr(self, name) < 0:
+                raise InputError("settings", f"{name} must not be negative ({getattr(self, name)})")
+        if not 0.0 <= self.min_coverage <= 1.0:
+            raise InputError("settings", f"min_coverage must lie in [0, 1], not {self.min_coverage}")
+        if (self.box_min is None) != (self.box_max is None):
+            raise InputError("settings", "give both box_min and box_max, or neither")
+        if self.box_min is not None and np.any(np.asarray(self.box_min, float) > np.asarray(self.box_max, float)):
+            raise InputError("settings", f"box_min {tuple(self.box_min)} exceeds box_max {tuple(self.box_max)}")
+
+
+# ---------------------------------------------------------------- rotations
+
+def slerp_rotation(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
+    """Rotation a fraction ``alpha`` of the way from ``Ra`` to ``Rb`` along the shortest arc."""
+    qa, qb = matrix_to_quat_wxyz(Ra), matrix_to_quat_wxyz(Rb)
+    dot = float(qa @ qb)
+    if dot < 0.0:
+        qb, dot = -qb, -dot
+    if dot > 0.9995:  # nearly identical: normalised lerp is exact enough
+        q = qa + alpha * (qb - qa)
+    else:
+        theta = math.acos(min(dot, 1.0))
+        q = (math.sin((1 - alpha) * theta) * qa + math.sin(alpha * theta) * qb) / math.sin(theta)
+    return quat_wxyz_to_matrix(q / np.linalg.norm(q))
+
+
+def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rodrigues' rotation about the unit vector ``axis``."""
+    k = np.asarray(axis, dtype=np.float64)
+    k = k / np.linalg.norm(k)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle_rad) * K + (1 - math.cos(angle_rad)) * K @ K
+
+
+def _random_unit_vector(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def pose_distances(views: list[View], rotation_weight: float) -> np.ndarray:
+    """Pairwise pose-space distances: centre distance + ``rotation_weight`` x rotation angle (rad)."""
+    C = np.array([v.centre for v in views]).reshape(-1, 3)
+    Q = np.array([matrix_to_quat_wxyz(v.R) for v in views]).reshape(-1, 4)
+    dc = np.linalg.norm(C[:, None, :] - C[None, :, :], axis=-1)
+    cos_half = np.clip(np.abs(Q @ Q.T), 0.0, 1.0)
+    angle = 2.0 * np.arccos(cos_half)
+    return dc + rotation_weight * angle
+
+
+# ---------------------------------------------------------------- constraints
+
+@dataclass
+class ViewConstraints:
+    """Checks a candidate pose. ``rejection(view)`` gives ``None`` (accepted) or a reason.
+
+    Without ``model`` the geometry is the sparse ``points``; with a model the rendered depth and
+    accumulated opacity of ``render_fn(model, camera, R, t)`` at ``render_size`` (long side).
+    """
+
+    box_min: np.ndarray
+    box_max: np.ndarray
+    min_distance: float = 0.0
+    min_coverage: float = 0.0
+    points: np.ndarray | None = None
+    model: object = None
+    render_fn: object = None
+    render_size: int = 64
+
+    def __post_init__(self):
+        self.box_min = np.asarray(self.box_min, dtype=np.float64).reshape(3)
+        self.box_max = np.asarray(self.box_max, dtype=np.float64).reshape(3)
+        if self.points is not None:
+            self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+
+    def inside_box(self, centre: np.ndarray) -> bool:
+        return bool(np.all(centre >= self.box_min) and np.all(centre <= self.box_max))
+
+    def geometry(self, view: View) -> tuple[float, float]:
+        """``(nearest depth in view, coverage in [0, 1])`` of the geometry this view sees."""
+        if self.model is not None:
+            return rendered_geometry(self.model, view, self.render_fn, self.render_size)
+        return sparse_geometry(self.points, view)
+
+    def rejection(self, view: View) -> str | None:
+        if not self.inside_box(view.centre):
+            return "outside the bounds"
+        if self.min_distance <= 0 and self.min_coverage <= 0:
+            return None
+        nearest, coverage = self.geometry(view)
+        if nearest < self.min_distance:
+            return "too close to geometry"
+        if coverage < self.min_coverage:
+            return "too little coverage"
+        return None
+
+
+def sparse_geometry(points: np.ndarray | None, view: View) -> tuple[float, float]:
+    """Nearest depth of the sparse points inside the view and the share of an
+    ``COVERAGE_GRID`` x ``COVERAGE_GRID`` image grid they fall into (0 coverage, inf depth if none)."""
+    if points is None or len(points) == 0:
+        return math.inf, 0.0
+    cam = view.camera
+    uv, z = project_points(cam, view.R, view.t, points)
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    if not np.any(inside):
+        return math.inf, 0.0
+    cells = np.floor(uv[inside] / [cam.width, cam.height] * COVERAGE_GRID).astype(np.int64)
+    occupied = np.unique(cells[:, 1] * COVERAGE_GRID + cells[:, 0])
+    return float(z[inside].min()), len(occupied) / COVERAGE_GRID**2
+
+
+def render_camera(camera: PinholeCamera, long_side: int) -> PinholeCamera:
+    """``camera`` scaled so its longer side has ``long_side`` pixels (never enlarged)."""
+    s = min(1.0, long_side / max(camera.width, camera.height))
+    return camera.scaled(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
+
+
+def rendered_geometry(model, view: View, render_fn=None, long_side: int = 64) -> tuple[float, float]:
+    """Nearest rendered depth where the model is opaque (alpha > 0.5) and mean accumulated opacity."""
+    import torch
+
+    if render_fn is None:
+        from ..gaussians.render import render as render_fn
+    with torch.no_grad():
+        out = render_fn(model, render_camera(view.camera, long_side), view.R, view.t)
+    alpha = out["alpha"].detach().cpu().numpy().astype(np.float64)
+    depth = out["depth"].detach().cpu().numpy().astype(np.float64)
+    solid = alpha > 0.5
+    nearest = float(depth[solid].min()) if np.any(solid) else math.inf
+    return nearest, float(alpha.mean())
+
+
+def capture_bounds(anchors: list[View], settings: SamplingSettings) -> tuple[np.ndarray, np.ndarray]:
+    """The user box, or the anchors' camera-centre box grown by ``settings.margin``."""
+    if settings.box_min is not None:
+        return np.asarray(settings.box_min, float).reshape(3), np.asarray(settings.box_max, float).reshape(3)
+    C = np.array([v.centre for v in anchors]).reshape(-1, 3)
+    return C.min(axis=0) - settings.margin, C.max(axis=0) + settings.margin
+
+
+def make_constraints(capture: Capture, anchors: list[View], settings: SamplingSettings, model=None,
+                     render_fn=None) -> ViewConstraints:
+    lo, hi = capture_bounds(anchors, settings)
+    return ViewConstraints(lo, hi, settings.min_distance, settings.min_coverage, points=capture.points,
+                           model=model, render_fn=render_fn, render_size=settings.fisher_resolution)
+
+
+# ---------------------------------------------------------------- neighbourhood sampling
+
+def propose_pose(anchors: list[View], neighbour_ids: np.ndarray, rng: np.random.Generator,
+                 max_translation: float, max_rotation_deg: float) -> tuple[View, np.ndarray, np.ndarray]:
+    """One candidate: a random anchor, lerp/slerp towards one of its neighbours, then perturbed.
+
+    Returns ``(anchor, R, t)``; the perturbation is uniform in a ball of radius ``max_translation``
+    and a rotation about a random axis by an angle up to ``max_rotation_deg`` (camera frame).
+    """
+    i = int(rng.integers(len(anchors)))
+    a = anchors[i]
+    if neighbour_ids.shape[1] > 0:
+        b = anchors[int(neighbour_ids[i, rng.integers(neighbour_ids.shape[1])])]
+        alpha = float(rng.uniform())
+        centre = (1 - alpha) * a.centre + alpha * b.centre
+        R = slerp_rotation(a.R, b.R, alpha)
+    else:
+        centre, R = a.centre.copy(), a.R.copy()
+    radius = max_translation * float(rng.uniform()) ** (1.0 / 3.0)  # uniform in the ball
+    centre = centre + radius * _random_unit_vector(rng)
+    angle = math.radians(max_rotation_deg) * float(rng.uniform())
+    R_wc = R.T @ axis_angle_matrix(_random_unit_vector(rng), angle)  # perturb about the camera's own axes
+    R = R_wc.T
+    return a, R, -R @ centre
+
+
+def neighbour_table(anchors: list[View], k: int, rotation_weight: float) -> np.ndarray:
+    """Indices (len(anchors), k') of each anchor's nearest other anchors in pose space."""
+    k = min(k, len(anchors) - 1)
+    if k <= 0:
+        return np.zeros((len(anchors), 0), dtype=np.int64)
+    D = pose_distances(anchors, rotation_weight)
+    np.fill_diagonal(D, np.inf)
+    return np.argsort(D, axis=1, kind="stable")[:, :k]
+
+
+def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
+                 neighbours: int, rotation_weight: float, max_translation: float, max_rotation_deg: float,
+                 max_tries: int, first_index: int = 0, source: str = "", progress: bool = False) -> list[View]:
+    """Up to ``count`` accepted novel views (rejection sampling); raises when none is accepted."""
+    table = neighbour_table(anchors, neighbours, rotation_weight)
+    accepted: list[View] = []
+    reasons: Counter = Counter()
+    bar = _progress(count, "sampling novel views", progress)
+    tries = 0
+    while len(accepted) < count and tries < max_tries:
+        tries += 1
+        anchor, R, t = propose_pose(anchors, table, rng, max_translation, max_rotation_deg)
+        view = View(NOVEL_NAME_FORMAT.format(first_index + len(accepted)), anchor.camera, R, t,
+                    camera_id=anchor.camera_id, kind="novel")
+        reason = constraints.rejection(view)
+        if reason is None:
+            accepted.append(view)
+            bar.update(1)
+        else:
+            reasons[reason] += 1
+    bar.close()
+    if not accepted:
+        detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common())
+        lo, hi = np.round(constraints.box_min, 3).tolist(), np.round(constraints.box_max, 3).tolist()
+        raise InputError(source or "bounds", f"the bounds admit no novel view: all {tries} candidate poses "
+                         f"were rejected ({detail}); box {lo} .. {hi}, min distance "
+                         f"{constraints.min_distance}, min coverage {constraints.min_coverage}")
+    return accepted
+
+
+# ---------------------------------------------------------------- entry point
+
+def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors: list[View] | None = None,
+                       keep: list[View] = (), model=None, render_fn=None, progress: bool = False) -> list[View]:
+    """New views (``kind="novel"``) for ``capture``: ``settings.count`` minus ``len(keep)`` of them.
+
+    ``anchors``: the pose set to sample around (default: the capture's mapping views).
+    ``keep``: novel views that stay (e.g. cameras an artist locked); Fisher counts their
+    information as already gathered, and new names do not collide with theirs.
+    ``model``: a Gaussian model; needed by ``"fisher"``, and when given the geometry constraints
+    use its rendered depth and opacity instead of the sparse points.
+    Raises :class:`InputError` (and returns nothing) for zero anchors, Fisher without a model, or
+    bounds that admit no view.
+    """
+    settings.validate()
+    source = capture.source or "capture"
+    if anchors is None:
+        anchors = capture.views_of_kind("mapping")
+    anchors = list(anchors)
+    if not anchors:
+        raise InputError(source, "has no mapping cameras to sample novel views around")
+    if settings.strategy == "fisher" and model is None:
+        raise InputError(source, "Fisher sampling needs a Gaussian model: train or load one first")
+    wanted = settings.count - len(keep)
+    if wanted <= 0:
+        return []
+    rng = np.random.default_rng(settings.seed)
+    constraints = make_constraints(capture, anchors, settings, model, render_fn)
+    first = _next_free_index(keep)
+    common = dict(neighbours=settings.neighbours, rotation_weight=settings.rotation_weight, source=source)
+    if settings.strategy == "neighbourhood":
+        return sample_poses(anchors, wanted, constraints, rng, max_translation=settings.max_translation,
+                            max_rotation_deg=settings.max_rotation_deg,
+                            max_tries=wanted * settings.max_tries_per_view, first_index=first,
+                            progress=progress, **common)
+    from .fisher import select_next_best_views
+
+    n_candidates = max(settings.candidates, wanted)
+    candidates = sample_poses(anchors, n_candidates, constraints, rng,
+                              max_translation=settings.max_translation * settings.candidate_spread,
+                              max_rotation_deg=settings.max_rotation_deg * settings.candidate_spread,
+                              max_tries=n_candidates * settings.max_tries_per_view, progress=progress, **common)
+    picked = select_next_best_views(model, capture.views_of_kind("mapping") + list(keep), candidates, wanted,
+                                    render_fn=render_fn, long_side=settings.fisher_resolution,
+                                    probes=settings.fisher_probes, lam=settings.fisher_lambda,
+                                    seed=settings.seed, progress=progress)
+    return [replace(candidates[i], name=NOVEL_NAME_FORMAT.format(first + n)) for n, i in enumerate(picked)]
+
+
+def _next_free_index(views) -> int:
+    taken = [-1]
+    for v in views:
+        head, _, tail = v.name.rpartition("_")
+        if head == "novel" and tail.isdigit():
+            taken.append(int(tail))
+    return max(taken) + 1
+
+
+# ---------------------------------------------------------------- coverage
+
+def frustum_counts(points: np.ndarray, views: list[View], near: float = 1e-6) -> np.ndarray:
+    """Per point, how many of ``views`` have it in front (depth > ``near``) and inside the image."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    counts = np.zeros(len(points), dtype=np.int32)
+    for v in views:
+        uv, z = project_points(v.camera, v.R, v.t, points)
+        with np.errstate(invalid="ignore"):
+            inside = (z > near) & (uv[:, 0] >= 0) & (uv[:, 0] < v.camera.width) & (uv[:, 1] >= 0) \
+                & (uv[:, 1] < v.camera.height)
+        counts += inside.astype(np.int32)
+    return counts
+
+
+# ---------------------------------------------------------------- serialisation (job files)
+
+def views_to_json(views: list[View]) -> list[dict]:
+    """Plain-JSON form of views (for background-job files)."""
+    out = []
+    for v in views:
+        c = v.camera
+        out.append({"name": v.name, "kind": v.kind, "camera_id": v.camera_id,
+                    "camera": [c.width, c.height, c.fx, c.fy, c.cx, c.cy],
+                    "R": np.asarray(v.R).tolist(), "t": np.asarray(v.t).tolist()})
+    return out
+
+
+def views_from_json(items: list[dict]) -> list[View]:
+    views = []
+    for d in items:
+        w, h, fx, fy, cx, cy = d["camera"]
+        views.append(View(d["name"], PinholeCamera(int(w), int(h), fx, fy, cx, cy), d["R"], d["t"],
+                          camera_id=d.get("camera_id"), kind=d.get("kind", "novel")))
+    return views
+
+
+# ---------------------------------------------------------------- progress
+
+def _progress(total: int, desc: str, enabled):
+    """tqdm bar when ``enabled`` is True; a callable ``enabled(step, total)`` gets the same updates."""
+    if callable(enabled):
+        return _CallbackProgress(total, enabled)
+    if enabled:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, unit="view")
+    return _NoProgress()
+
+
+class _NoProgress:
+    def update(self, n=1):
+        pass
+
+    def close(self):
+        pass
+
+
+class _CallbackProgress:
+    def __init__(self, total, callback):
+        self.total, self.step, self.callback = total, 0, callback
+
+    def update(self, n=1):
+        self.step += n
+        self.callback(self.step, self.total)
+
+    def close(self):
+        pass
