@@ -8,7 +8,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import capture as blender_capture
-from ..pipeline.core.errors import PoIError
+from .common import report_poi_errors
 
 UP_AXIS_ITEMS = [
     ("NONE", "Keep COLMAP World", "Use COLMAP's coordinates as Blender's world"),
@@ -55,6 +55,7 @@ class POI_OT_import_colmap(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @report_poi_errors
     def execute(self, context):
         s = _settings(context)
         path = self.filepath or self.directory
@@ -66,11 +67,7 @@ class POI_OT_import_colmap(bpy.types.Operator):
             kwargs = dict(image_dir=bpy.path.abspath(s.image_dir) if s.image_dir else None, up_axis=s.up_axis,
                           gravity=tuple(s.gravity), centre=s.centre, undistort=s.undistort,
                           background_images=s.background_images, point_cloud=s.point_cloud)
-        try:
-            result = blender_capture.import_colmap_model(bpy.path.abspath(path), scene=context.scene, **kwargs)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        result = blender_capture.import_colmap_model(bpy.path.abspath(path), scene=context.scene, **kwargs)
         _report_warnings(self, result.warnings)
         self.report({"INFO"}, f"imported {len(result.cameras)} cameras"
                               + (f" and {len(result.points.data.vertices)} points" if result.points else ""))
@@ -91,6 +88,7 @@ class POI_OT_export_colmap(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @report_poi_errors
     def execute(self, context):
         if not self.directory:
             self.report({"ERROR"}, "choose an output folder")
@@ -98,12 +96,8 @@ class POI_OT_export_colmap(bpy.types.Operator):
         cameras = None
         if self.selected_only:
             cameras = sorted((o for o in context.selected_objects if o.type == "CAMERA"), key=lambda o: o.name)
-        try:
-            result = blender_capture.export_colmap_model(bpy.path.abspath(self.directory), scene=context.scene,
-                                                         binary=self.binary, cameras=cameras)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        result = blender_capture.export_colmap_model(bpy.path.abspath(self.directory), scene=context.scene,
+                                                     binary=self.binary, cameras=cameras)
         _report_warnings(self, result.warnings)
         self.report({"INFO"}, f"wrote {result.num_images} images and {result.num_points} points to {result.folder}")
         return {"FINISHED"}

@@ -10,7 +10,7 @@ import bpy
 from bpy.props import EnumProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import compositor as blender_compositor
-from ..pipeline.core.errors import PoIError
+from .common import report_poi_errors
 from .preferences import get_preferences
 
 EXR_PATH_PROPERTY = "poi_exr_path"
@@ -51,16 +51,13 @@ class POI_OT_open_exr_in_compositor(bpy.types.Operator):
     def poll(cls, context):
         return bool(camera_exr_path(context.active_object))
 
+    @report_poi_errors
     def execute(self, context):
         path = bpy.path.abspath(self.filepath) if self.filepath else camera_exr_path(context.active_object)
         if not path:
             self.report({"ERROR"}, "Select a novel camera with a 'poi_exr_path' property")
             return {"CANCELLED"}
-        try:
-            tree = blender_compositor.open_exr_in_compositor(path, scene=context.scene, view=self.view)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        tree = blender_compositor.open_exr_in_compositor(path, scene=context.scene, view=self.view)
         self.report({"INFO"}, f"Compositor '{tree.name}' shows {self.view} of {path}")
         return {"FINISHED"}
 
@@ -76,14 +73,11 @@ class POI_OT_inspect_exr(bpy.types.Operator):
     def poll(cls, context):
         return bool(camera_exr_path(context.active_object))
 
+    @report_poi_errors
     def execute(self, context):
         prefs = get_preferences(context)
-        try:
-            summary = blender_compositor.summarise_exr(camera_exr_path(context.active_object),
-                                                       python_preference=prefs.python_executable if prefs else "")
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        summary = blender_compositor.summarise_exr(camera_exr_path(context.active_object),
+                                                   python_preference=prefs.python_executable if prefs else "")
         for line in summary.splitlines():
             self.report({"INFO"}, line)
         return {"FINISHED"}

@@ -9,8 +9,8 @@ import bpy
 from bpy.props import StringProperty
 
 from ..pipeline.blender import gaussians as blender_gaussians
-from ..pipeline.core.errors import PoIError
-from .preferences import get_preferences
+from .common import report_poi_errors
+from .preferences import job_python_preference
 
 try:
     from bpy_extras.io_utils import ImportHelper
@@ -36,12 +36,9 @@ class POI_OT_import_gaussians(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
     filepath: StringProperty(name="File", subtype="FILE_PATH", default="")
 
+    @report_poi_errors
     def execute(self, context):
-        try:
-            obj = blender_gaussians.import_gaussians(bpy.path.abspath(self.filepath))
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        obj = blender_gaussians.import_gaussians(bpy.path.abspath(self.filepath))
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)
@@ -62,11 +59,10 @@ class POI_OT_preview_gaussians(bpy.types.Operator):
     def poll(cls, context):
         return context.scene.camera is not None and _gaussian_object(context) is not None
 
+    @report_poi_errors
     def execute(self, context):
         obj = _gaussian_object(context)
-        prefs = get_preferences(context)
-        python = getattr(prefs, "python_executable", "") if prefs is not None else ""
-        python = bpy.path.abspath(python) if python else ""
+        python = job_python_preference(context)
 
         def done(image, message):
             print(f"PoI: {message}")
@@ -74,11 +70,7 @@ class POI_OT_preview_gaussians(bpy.types.Operator):
                 for area in window.screen.areas:
                     area.tag_redraw()
 
-        try:
-            result = blender_gaussians.preview_through_camera(context.scene, obj, python=python, on_done=done)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        result = blender_gaussians.preview_through_camera(context.scene, obj, python=python, on_done=done)
         warnings = getattr(result, "warnings", [])
         for w in warnings:
             self.report({"WARNING"}, w)

@@ -14,8 +14,8 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
                        StringProperty)
 
 from ..pipeline.core.config import DEFAULTS
-from ..pipeline.core.errors import PoIError
-from .preferences import get_preferences
+from .common import JobSlotProperties, report_poi_errors
+from .preferences import job_python_preference
 
 FISHER_JOB_KIND = "fisher_views"  # pipeline.blender.novel_views.FISHER_JOB_KIND
 
@@ -41,7 +41,7 @@ STRATEGY_ITEMS = [
 ]
 
 
-class PoINovelViews(bpy.types.PropertyGroup):
+class PoINovelViews(JobSlotProperties, bpy.types.PropertyGroup):
     strategy: EnumProperty(name="Strategy", items=STRATEGY_ITEMS, default=DEFAULTS["novel"]["strategy"])
     count: IntProperty(name="Count", description="Size of the novel set, locked cameras included", min=1,
                        default=DEFAULTS["novel"]["count"])
@@ -64,20 +64,7 @@ class PoINovelViews(bpy.types.PropertyGroup):
     model_path: StringProperty(name="Gaussian Model", description="Fisher: trained 3DGS .ply", subtype="FILE_PATH")
     jobs_dir: StringProperty(name="Jobs Folder", subtype="DIR_PATH", default="//poi_jobs")
     export_dir: StringProperty(name="Export Folder", subtype="DIR_PATH", default="//novel_colmap")
-    # Job state, written by pipeline.blender.jobs
-    kind: StringProperty(name="Job Kind", default="")
-    workdir: StringProperty(name="Job Folder", subtype="DIR_PATH", default="")
-    pid: IntProperty(name="Process", default=0)
-    host: StringProperty(name="Host", default="")
-    state: StringProperty(name="State", default="")
-    step: IntProperty(name="Step", default=0)
-    total: IntProperty(name="Total", default=0)
-    progress: FloatProperty(name="Progress", subtype="FACTOR", min=0.0, max=1.0, default=0.0)
-    metrics_text: StringProperty(name="Metrics", default="")
-    eta_text: StringProperty(name="Time", default="")
-    message: StringProperty(name="Message", default="")
-    error: StringProperty(name="Error", default="")
-    results_loaded: BoolProperty(name="Results Loaded", default=False)
+    # The job state (Fisher sampling), written by pipeline.blender.jobs, comes from JobSlotProperties
 
     def sampling_settings(self):
         from ..pipeline.views.sampling import SamplingSettings
@@ -93,11 +80,6 @@ def _slot(scene):
     return getattr(scene, "poi_novel_views", None)
 
 
-def _python_preference(context) -> str:
-    prefs = get_preferences(context)
-    return bpy.path.abspath(prefs.python_executable) if prefs is not None and prefs.python_executable else ""
-
-
 def _look_through(context):
     for area in getattr(context.screen, "areas", ()) if context.screen else ():
         if area.type == "VIEW_3D":
@@ -111,23 +93,20 @@ class POI_OT_novel_sample(bpy.types.Operator):
     bl_description = "Replace the unlocked cameras of 'PoI Novel Cameras' with newly sampled ones"
     bl_options = {"REGISTER", "UNDO"}
 
+    @report_poi_errors
     def execute(self, context):
         bnv = _bnv_or_report(self)
         if bnv is None:
             return {"CANCELLED"}
         props = context.scene.poi_novel_views
         settings = props.sampling_settings()
-        try:
-            if settings.strategy == "fisher":
-                workdir = os.path.join(bpy.path.abspath(props.jobs_dir), f"fisher-{time.strftime('%Y%m%d-%H%M%S')}")
-                status = bnv.start_fisher_job(context.scene, props, settings, bpy.path.abspath(props.model_path),
-                                              workdir, _python_preference(context))
-                self.report({"ERROR"} if status.state == "failed" else {"INFO"}, status.summary())
-                return {"FINISHED"}
-            cams = bnv.sample_novel_cameras(context.scene, settings)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if settings.strategy == "fisher":
+            workdir = os.path.join(bpy.path.abspath(props.jobs_dir), f"fisher-{time.strftime('%Y%m%d-%H%M%S')}")
+            status = bnv.start_fisher_job(context.scene, props, settings, bpy.path.abspath(props.model_path),
+                                          workdir, job_python_preference(context))
+            self.report({"ERROR"} if status.state == "failed" else {"INFO"}, status.summary())
+            return {"FINISHED"}
+        cams = bnv.sample_novel_cameras(context.scene, settings)
         self.report({"INFO"}, f"{len(cams)} novel cameras sampled into {bnv.NOVEL_COLLECTION!r}")
         return {"FINISHED"}
 
@@ -201,16 +180,13 @@ class POI_OT_novel_step(bpy.types.Operator):
 
     step: IntProperty(name="Step", default=1)
 
+    @report_poi_errors
     def execute(self, context):
         bnv = _bnv_or_report(self)
         if bnv is None:
             return {"CANCELLED"}
-        try:
-            obj = bnv.step_novel_camera(context.scene, self.step)
-            shown = bnv.preview_gaussian_render(context.scene, obj, _python_preference(context))
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        obj = bnv.step_novel_camera(context.scene, self.step)
+        shown = bnv.preview_gaussian_render(context.scene, obj, job_python_preference(context))
         _look_through(context)
         self.report({"INFO"}, f"{obj.name}" + ("" if shown is not None else " (no Gaussian preview available)"))
         return {"FINISHED"}
@@ -221,15 +197,12 @@ class POI_OT_novel_coverage(bpy.types.Operator):
     bl_label = "Update Coverage"
     bl_description = "Write 'observations_with_novel' on the point cloud: observations plus novel cameras seeing each point"
 
+    @report_poi_errors
     def execute(self, context):
         bnv = _bnv_or_report(self)
         if bnv is None:
             return {"CANCELLED"}
-        try:
-            counts = bnv.update_coverage(context.scene)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        counts = bnv.update_coverage(context.scene)
         self.report({"INFO"}, f"{bnv.COVERAGE_ATTRIBUTE}: {int((counts == 0).sum())} of {len(counts)} points unseen")
         return {"FINISHED"}
 
@@ -241,16 +214,13 @@ class POI_OT_novel_export(bpy.types.Operator):
 
     binary: BoolProperty(name="Binary", default=True)
 
+    @report_poi_errors
     def execute(self, context):
         bnv = _bnv_or_report(self)
         if bnv is None:
             return {"CANCELLED"}
         folder = bpy.path.abspath(context.scene.poi_novel_views.export_dir)
-        try:
-            path = bnv.export_novel_colmap(context.scene, folder, binary=self.binary)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        path = bnv.export_novel_colmap(context.scene, folder, binary=self.binary)
         self.report({"INFO"}, f"novel cameras written to {path}")
         return {"FINISHED"}
 

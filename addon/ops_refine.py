@@ -13,6 +13,7 @@ from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, 
 
 from ..pipeline.views import refine
 from ..pipeline.core.errors import PoIError, StageError
+from .common import report_poi_errors
 from .preferences import get_preferences
 
 
@@ -83,6 +84,7 @@ class POI_OT_refine_check(bpy.types.Operator):
     bl_idname = "poi.refine_check"
     bl_label = "Check Refiner"
 
+    @report_poi_errors
     def execute(self, context):
         s = context.scene.poi_refine
         settings = refine_settings(context)
@@ -93,9 +95,8 @@ class POI_OT_refine_check(bpy.types.Operator):
                 settings["refiner_options"].get("allow_download", False),
                 prefs.python_executable if prefs is not None else "")
         except PoIError as exc:
-            s.status = str(exc)
-            self.report({"ERROR"}, s.status)
-            return {"CANCELLED"}
+            s.status = str(exc)  # shown in the panel; the decorator reports it
+            raise
         s.status = st.summary()
         self.report({"INFO"} if st.ready else {"WARNING"}, s.status)
         return {"FINISHED"}

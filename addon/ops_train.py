@@ -10,12 +10,12 @@ import os
 import time
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import jobs as blender_jobs
 from ..pipeline.core.config import DEFAULTS
-from ..pipeline.core.errors import PoIError
-from .preferences import get_preferences
+from .common import JobSlotProperties, report_poi_errors
+from .preferences import get_preferences, job_python_preference
 
 MODES = [
     ("base", "Base", "Mapping images only"),
@@ -31,47 +31,25 @@ WAIT_ITEMS = [
 ]
 
 
-class PoITrainJob(bpy.types.PropertyGroup):
-    # Settings
+class PoITrainJob(JobSlotProperties, bpy.types.PropertyGroup):
+    # Settings (the job state, written by pipeline.blender.jobs, comes from JobSlotProperties)
     workspace_dir: StringProperty(name="Workspace", description="Folder where the pipeline keeps every stage's output "
                                   "(the same layout as pipeline/run.py)", subtype="DIR_PATH", default="//poi_workspace")
     image_dir: StringProperty(name="Images", description="Folder of the capture's photos (default: the folder "
                               "recorded at import)", subtype="DIR_PATH", default="")
     gaussian_iterations: IntProperty(name="3DGS Iterations", min=1, default=DEFAULTS["gaussians"]["iterations"],
                                      description="Training iterations of the Gaussian model (when no .ply is imported)")
-    dataset_dir: StringProperty(name="Capture", description="Folder of the mapping capture (7-Scenes layout)",
-                                subtype="DIR_PATH", default="")
-    novel_views_dir: StringProperty(name="Novel Views", description="Folder of novel views (optional for Base)",
-                                    subtype="DIR_PATH", default="")
-    jobs_dir: StringProperty(name="Jobs Folder", description="Each training run gets its own folder in here",
-                             subtype="DIR_PATH", default="//poi_jobs")
+    jobs_dir: StringProperty(name="Jobs Folder", description="Each job of another kind (scripts: "
+                             "poi.train_start(kind=..)) gets its own folder in here", subtype="DIR_PATH",
+                             default="//poi_jobs")
     mode: EnumProperty(name="Mode", items=MODES, default="poi")
     iterations: IntProperty(name="Iterations", min=1, default=DEFAULTS["scr"]["iterations"],
                             description="SCR training iterations (the pipeline's default, scr.iterations)")
     seed: IntProperty(name="Seed", min=0, default=0)
-    # Job state, written by pipeline.blender.jobs
-    kind: StringProperty(name="Job Kind", default="")
-    workdir: StringProperty(name="Job Folder", subtype="DIR_PATH", default="")
-    pid: IntProperty(name="Process", default=0)
-    host: StringProperty(name="Host", default="")
-    state: StringProperty(name="State", default="")
-    step: IntProperty(name="Step", default=0)
-    total: IntProperty(name="Total", default=0)
-    progress: FloatProperty(name="Progress", subtype="FACTOR", min=0.0, max=1.0, default=0.0)
-    metrics_text: StringProperty(name="Metrics", default="")
-    eta_text: StringProperty(name="Time", default="")
-    message: StringProperty(name="Message", default="")
-    error: StringProperty(name="Error", default="")
-    results_loaded: BoolProperty(name="Results Loaded", default=False)
 
 
 def _slot(scene):
     return getattr(scene, "poi_train", None)
-
-
-def _python_preference(context) -> str:
-    prefs = get_preferences(context)
-    return bpy.path.abspath(prefs.python_executable) if prefs is not None and prefs.python_executable else ""
 
 
 class POI_OT_train_start(bpy.types.Operator):
@@ -86,6 +64,7 @@ class POI_OT_train_start(bpy.types.Operator):
                                 default="", options={"HIDDEN", "SKIP_SAVE"})
     wait: EnumProperty(name="Wait", default="AUTO", options={"SKIP_SAVE"}, items=WAIT_ITEMS)
 
+    @report_poi_errors
     def execute(self, context):
         if self.kind == "pipeline":
             return self._run_pipeline(context)
@@ -101,21 +80,17 @@ class POI_OT_train_start(bpy.types.Operator):
         scr = {"mode": settings.mode, "iterations": settings.iterations, "seed": settings.seed}
         if prefs is not None and prefs.device != "auto":
             scr["device"] = prefs.device
-        try:
-            exported = blender_pipeline.export_scene_to_workspace(
-                context.scene, workspace, image_dir=bpy.path.abspath(settings.image_dir) if settings.image_dir else "")
-            if settings.mode != "base" and not exported["novel"]:
-                self.report({"ERROR"}, "no novel cameras: sample or add some first (or choose mode Base)")
-                return {"CANCELLED"}
-            cfg = blender_pipeline.pipeline_config(context.scene, {
-                "scr": scr, "gaussians": {"iterations": settings.gaussian_iterations},
-                "job": {"python": _python_preference(context)}})
-            stages = blender_pipeline.RUN_STAGES if settings.mode != "base" else ("train", "evaluate")
-            status = blender_pipeline.start_pipeline_job(context.scene, settings, workspace, cfg, stages=stages,
-                                                         python_preference=_python_preference(context), block=block)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
+        exported = blender_pipeline.export_scene_to_workspace(
+            context.scene, workspace, image_dir=bpy.path.abspath(settings.image_dir) if settings.image_dir else "")
+        if settings.mode != "base" and not exported["novel"]:
+            self.report({"ERROR"}, "no novel cameras: sample or add some first (or choose mode Base)")
             return {"CANCELLED"}
+        cfg = blender_pipeline.pipeline_config(context.scene, {
+            "scr": scr, "gaussians": {"iterations": settings.gaussian_iterations},
+            "job": {"python": job_python_preference(context)}})
+        stages = blender_pipeline.RUN_STAGES if settings.mode != "base" else ("train", "evaluate")
+        status = blender_pipeline.start_pipeline_job(context.scene, settings, workspace, cfg, stages=stages,
+                                                     python_preference=job_python_preference(context), block=block)
         for w in exported["warnings"]:
             self.report({"WARNING"}, w)
         self.report({"ERROR"} if status.state == "failed" else {"INFO"}, status.summary())
@@ -124,10 +99,6 @@ class POI_OT_train_start(bpy.types.Operator):
     def _run_kind(self, context):
         settings = context.scene.poi_train
         params = {"config": {"mode": settings.mode, "iterations": settings.iterations, "seed": settings.seed}}
-        if settings.dataset_dir:
-            params["dataset_7scenes"] = bpy.path.abspath(settings.dataset_dir)
-        if settings.novel_views_dir:
-            params["novel_views"] = bpy.path.abspath(settings.novel_views_dir)
         prefs = get_preferences(context)
         if prefs is not None and prefs.device != "auto":
             params["config"]["device"] = prefs.device
@@ -138,12 +109,8 @@ class POI_OT_train_start(bpy.types.Operator):
             return {"CANCELLED"}
         workdir = os.path.join(bpy.path.abspath(settings.jobs_dir), f"{self.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
         block = None if self.wait == "AUTO" else self.wait == "WAIT"
-        try:
-            status = blender_jobs.start_scene_job(context.scene, settings, self.kind, params, workdir,
-                                                  _python_preference(context), block=block)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        status = blender_jobs.start_scene_job(context.scene, settings, self.kind, params, workdir,
+                                              job_python_preference(context), block=block)
         self.report({"ERROR"} if status.state == "failed" else {"INFO"}, status.summary())
         return {"FINISHED"}
 
@@ -157,12 +124,9 @@ class POI_OT_train_cancel(bpy.types.Operator):
     def poll(cls, context):
         return context.scene.poi_train.state in ("starting", "running")
 
+    @report_poi_errors
     def execute(self, context):
-        try:
-            blender_jobs.cancel_scene_job(context.scene.poi_train)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        blender_jobs.cancel_scene_job(context.scene.poi_train)
         self.report({"INFO"}, "Cancel requested: the job stops at its next checkpoint")
         return {"FINISHED"}
 
@@ -178,14 +142,11 @@ class POI_OT_train_resume(bpy.types.Operator):
     def poll(cls, context):
         return context.scene.poi_train.state in ("cancelled", "failed")
 
+    @report_poi_errors
     def execute(self, context):
         block = None if self.wait == "AUTO" else self.wait == "WAIT"
-        try:
-            status = blender_jobs.resume_scene_job(context.scene, context.scene.poi_train,
-                                                   _python_preference(context), block=block)
-        except PoIError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        status = blender_jobs.resume_scene_job(context.scene, context.scene.poi_train,
+                                               job_python_preference(context), block=block)
         self.report({"INFO"}, status.summary())
         return {"FINISHED"}
 

@@ -44,4 +44,10 @@ def get_preferences(context=None):
     return addon.preferences if addon is not None else None
 
 
+def job_python_preference(context=None) -> str:
+    """The 'Job Python' preference as an absolute path ('' when unset: the job finds one itself)."""
+    prefs = get_preferences(context)
+    return bpy.path.abspath(prefs.python_executable) if prefs is not None and prefs.python_executable else ""
+
+
 classes = (PoIPreferences,)

@@ -20,7 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline import stages  # noqa: E402
+from pipeline.stages import base as stage_base, train as train_stage  # noqa: E402
 from pipeline.scr.train import train_scr  # noqa: E402
 from pipeline.runner.workspace import Workspace  # noqa: E402
 
@@ -35,10 +35,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     ws = Workspace(a.workspace)
     cfg = json.loads((ws.root / "config.json").read_text())
-    capture = stages.load_capture(ws)
-    sc = stages.scr_config(cfg, capture)
+    capture = stage_base.load_capture(ws)
+    sc = train_stage.scr_config(cfg, capture)
     sc.update(mode="poa", iterations=a.iterations)
-    novel = stages.novel_view_images(ws, True)
+    novel = train_stage.novel_view_images(ws, True)
     rows = []
 
     def observe(it, errors, valid, is_novel):

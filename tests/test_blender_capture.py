@@ -15,7 +15,7 @@ bpy = pytest.importorskip("bpy")
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Matrix, Vector  # noqa: E402
 
-from pipeline import colmap_io  # noqa: E402
+from pipeline.io import colmap as colmap_io  # noqa: E402
 
 from pipeline.blender import capture as blender_capture
 from pipeline.core.camera import pinhole_from_blender_params, pose_from_blender_matrix  # noqa: E402

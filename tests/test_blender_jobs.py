@@ -20,7 +20,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 import addon_utils  # noqa: E402  (part of bpy)
 
-from pipeline import job as jobs_cli  # noqa: E402  (top-level package: the same protocol on disk)
+from pipeline.runner import job as jobs_cli  # noqa: E402  (top-level package: the same protocol on disk)
 
 ROOT = Path(__file__).resolve().parents[1]
 REPO_MODULE = "poi_jobs_test"

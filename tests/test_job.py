@@ -268,7 +268,7 @@ def test_find_job_python_order_and_errors(tmp_path, monkeypatch):
 
 def test_terminal_gets_a_tqdm_bar(tmp_path):
     """On a TTY (a real pseudo-terminal, 100 columns) progress is a tqdm bar with the metrics."""
-    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from pipeline import job; "
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from pipeline.runner import job; "
             f"s = job.run_job_blocking('count_test', {{'steps': 5, 'step_seconds': 0.02}}, {str(tmp_path / 'run')!r}, "
             "python=sys.executable); print('STATE', s.state)")
     pid, fd = pty.fork()

@@ -1,5 +1,5 @@
 """Training loop plumbing: resume after a kill equals an uninterrupted run, the job entry point
-(progress, cancel, outputs), and DistributedDataParallel over 2 CPU processes (real torchrun)."""
+(progress, cancel, outputs; mapping images only), and DistributedDataParallel over 2 CPU processes (real torchrun)."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.io.datasets import load_7scenes, load_rgb
+from pipeline.io.datasets import load_7scenes
 from pipeline.core.errors import InputError
 from pipeline.scr.buffer import ViewImage
 from pipeline.scr.head import head_from_state
@@ -22,7 +22,7 @@ from test_scr_synthetic import render, room_view
 torch.set_num_threads(1)  # the test machine is shared: one thread is faster than two under load
 ROOT = Path(__file__).resolve().parents[1]
 
-TINY = dict(iterations=30, batch_size=256, head_width=32, head_blocks=1, checkpoint_every=10, report_every=5,
+TINY = dict(mode="base", iterations=30, batch_size=256, head_width=32, head_blocks=1, checkpoint_every=10, report_every=5,
             threads=1, warmup_fraction=0.2, tau_r=30.0,
             buffer=dict(image_height=96, samples_per_image=128))
 
@@ -120,14 +120,8 @@ def _write_npz(path, rgb, view, alpha=None):
 
 
 def test_job_entry_point_progress_cancel_and_outputs(redkitchen, tmp_path):
-    cap = load_7scenes(redkitchen, frames=[100, 102])
-    nov_dir = tmp_path / "novel"
-    nov_dir.mkdir()
-    for v in cap.views:
-        _write_npz(nov_dir / f"nv{v.image_id}.npz", load_rgb(cap.image_path(v)), v,
-                   alpha=np.ones((480, 640), np.float32))
-    params = {"dataset_7scenes": str(redkitchen), "mapping_frames": [0, 50, 200], "novel_views": str(nov_dir),
-              "config": dict(TINY, mode="poi", buffer=dict(image_height=120, samples_per_image=128))}
+    params = {"dataset_7scenes": str(redkitchen), "mapping_frames": [0, 50, 200],
+              "config": dict(TINY, mode="base", buffer=dict(image_height=120, samples_per_image=128))}
     cancel = Reporter(tmp_path / "job1", stop_after_checks=0)
     assert run_job(params, cancel) == {"status": "cancelled", "iteration": 0}
 
@@ -137,15 +131,11 @@ def test_job_entry_point_progress_cancel_and_outputs(redkitchen, tmp_path):
     steps = [s for s, _, _ in rep.steps]
     assert steps == list(range(5, 31, 5)) and all(t == 30 for _, t, _ in rep.steps)
     assert {"loss", "poi_fraction"} <= set(rep.steps[-1][2])
-    assert 0 <= out["poi_fraction"] <= 1 and out["novel_total"] > 0
+    assert out["novel_total"] == 0 and "poi_exports" not in out
     head = head_from_state(torch.load(out["head"], weights_only=False))
     assert torch.isfinite(head(torch.randn(3, 64))).all()
-    with np.load(Path(out["poi_exports"]) / "nv100.npz") as z:
-        assert z["mask"].shape == (15, 20) and z["mask"].dtype == bool
-        assert z["error"].shape == (15, 20) and z["coords"].shape == (15, 20, 3)
-        assert int(z["mask"].sum()) <= out["novel_total"]
-    with pytest.raises(InputError, match="no novel views"):
-        run_job(dict(params, novel_views=str(tmp_path / "empty")), Reporter(tmp_path / "job3"))
+    with pytest.raises(InputError, match="mode 'poi' needs novel views"):  # PoI runs through the train stage
+        run_job(dict(params, config=dict(params["config"], mode="poi")), Reporter(tmp_path / "job3"))
     with pytest.raises(InputError, match="missing 'capture'"):
         run_job({"config": {}}, Reporter(tmp_path / "job4"))
 

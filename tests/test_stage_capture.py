@@ -56,7 +56,7 @@ def test_novel_anchors_mapping_query_or_a_user_pose_file(tmp_path, redkitchen):
 
     from pipeline.core.capture import Capture, read_capture_json, write_capture_json
     from pipeline.core.errors import InputError
-    from pipeline.stages import novel_anchors
+    from pipeline.stages.sample import novel_anchors
 
     ws, _ = _capture(tmp_path, redkitchen, query_every=8)
     capture = read_capture_json(ws.capture_dir / "capture.json")

@@ -1,61 +1,10 @@
-"""Workspace manifest (skip / rerun / resume rules) and the configuration layering."""
+"""The configuration layering (when a stage reruns: tests/test_stage_currency.py)."""
 import json
 
 import pytest
 
 from pipeline.core.config import DEFAULTS, build_config
-from pipeline.core.errors import InputError
-from pipeline.runner.workspace import Stage, Workspace, is_stage_current, run_stage
-
-
-def _counting_stage(name, calls, depends=(), sections=("novel",), fail=False):
-    def run(ws, cfg):
-        calls.append(name)
-        if fail:
-            raise RuntimeError("boom")
-        out = ws.root / f"{name}.txt"
-        out.write_text(str(cfg["novel"]["count"]))
-        return {"outputs": [out.name], "value": cfg["novel"]["count"]}
-
-    return Stage(name, run, sections=sections, depends=depends)
-
-
-def test_stage_skips_when_unchanged_and_reruns_when_settings_change(tmp_path):
-    ws = Workspace(tmp_path)
-    calls = []
-    a = _counting_stage("a", calls)
-    b = _counting_stage("b", calls, depends=("a",), sections=())
-    cfg = build_config()
-    assert not run_stage(ws, a, cfg, log=lambda m: None).skipped
-    assert not run_stage(ws, b, cfg, log=lambda m: None).skipped
-    assert run_stage(ws, a, cfg, log=lambda m: None).skipped
-    assert run_stage(ws, b, cfg, log=lambda m: None).skipped
-    assert calls == ["a", "b"]
-    # a setting of a's section changes: a reruns, and b (which reads a) reruns too
-    cfg2 = build_config(overrides=["novel.count=7"])
-    assert not run_stage(ws, a, cfg2, log=lambda m: None).skipped
-    assert not is_stage_current(ws, b, cfg2)
-    assert not run_stage(ws, b, cfg2, log=lambda m: None).skipped
-    assert calls == ["a", "b", "a", "b"]
-    m = json.loads(ws.manifest_path.read_text())
-    assert m["stages"]["a"]["summary"]["value"] == 7 and m["stages"]["a"]["status"] == "done"
-    assert m["stages"]["a"]["seconds"] >= 0 and "peak_rss_mb" in m["stages"]["a"]
-
-
-def test_missing_output_and_failure_rerun(tmp_path):
-    ws = Workspace(tmp_path)
-    calls = []
-    a = _counting_stage("a", calls)
-    cfg = build_config()
-    run_stage(ws, a, cfg, log=lambda m: None)
-    (tmp_path / "a.txt").unlink()
-    assert not run_stage(ws, a, cfg, log=lambda m: None).skipped  # output gone: redo
-    bad = _counting_stage("bad", calls, fail=True)
-    with pytest.raises(RuntimeError):
-        run_stage(ws, bad, cfg, log=lambda m: None)
-    entry = ws.stage_entry("bad")
-    assert entry["status"] == "failed" and "boom" in entry["error"]
-    assert not is_stage_current(ws, bad, cfg)
+from pipeline.core.errors import ConfigError, InputError
 
 
 def test_config_layers_file_then_options_then_set(tmp_path):
@@ -76,13 +25,14 @@ def test_config_errors_name_the_file(tmp_path):
         build_config(bad)
     unk = tmp_path / "unk.json"
     unk.write_text('{"nosuch": {}}')
-    with pytest.raises(InputError, match="unknown config section"):
+    with pytest.raises(InputError, match="unk.json: unknown section nosuch"):
         build_config(unk)
-    with pytest.raises(ValueError, match="unknown section"):
+    # --set errors are ConfigErrors (an InputError: run.py prints one line), no longer ValueErrors
+    with pytest.raises(ConfigError, match="unknown section nosuch"):
         build_config(overrides=["nosuch.key=1"])
-    with pytest.raises(ValueError, match="is a value, not a section"):
+    with pytest.raises(ConfigError, match="is a value, not a section"):
         build_config(overrides=["scr.iterations.x=1"])
-    with pytest.raises(ValueError, match="expects section.key"):
+    with pytest.raises(ConfigError, match="expects section.key"):
         build_config(overrides=["scr=1"])
 
 

@@ -237,18 +237,17 @@ def describe_node_tree(tree) -> dict:
 
 def save_template(path=TEMPLATE_PATH) -> Path:
     """Build the node group and write it (only it) into a compressed .blend; returns the path."""
-    bpy = _bpy()
-    import os
+    from ..core.atomic import atomic_path
 
+    bpy = _bpy()
     path = Path(path)
     old = bpy.data.node_groups.get(INSPECT_GROUP_NAME)
     if old is not None:
         bpy.data.node_groups.remove(old)
     group = build_inspect_group()
     group.use_fake_user = True
-    tmp = path.with_name(f".{path.name}.tmp.blend")
-    bpy.data.libraries.write(str(tmp), {group}, fake_user=True, compress=True)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".blend") as tmp:
+        bpy.data.libraries.write(str(tmp), {group}, fake_user=True, compress=True)
     return path
 
 

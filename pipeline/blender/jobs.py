@@ -4,7 +4,7 @@ A *slot* is a property group on the scene (e.g. ``scene.poi_train``, defined by 
 these fields, written here and drawn by the panels:
 
 ``kind, workdir, pid, host, state, step, total, progress (0..1), metrics_text, eta_text, message,
-error, results_loaded``
+error, results_loaded`` (:func:`slot_properties`: declare them once, in every slot's property group)
 
 Stages register how to find their slot (:func:`register_slot`) and, per job kind, how to load a
 finished job's results back into the scene (:func:`register_result_loader`, e.g. PoI masks onto
@@ -27,6 +27,27 @@ POLL_INTERVAL_S = 1.0
 _SLOT_GETTERS: list[Callable] = []
 # job kind -> loader(scene, slot, status) -> optional message; called once when a job finished.
 RESULT_LOADERS: dict[str, Callable] = {}
+
+
+def slot_properties() -> dict:
+    """The slot fields as ``bpy.props`` definitions, for a property group's ``__annotations__``."""
+    from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
+
+    return {
+        "kind": StringProperty(name="Job Kind", default=""),
+        "workdir": StringProperty(name="Job Folder", subtype="DIR_PATH", default=""),
+        "pid": IntProperty(name="Process", default=0),
+        "host": StringProperty(name="Host", default=""),
+        "state": StringProperty(name="State", default=""),
+        "step": IntProperty(name="Step", default=0),
+        "total": IntProperty(name="Total", default=0),
+        "progress": FloatProperty(name="Progress", subtype="FACTOR", min=0.0, max=1.0, default=0.0),
+        "metrics_text": StringProperty(name="Metrics", default=""),
+        "eta_text": StringProperty(name="Time", default=""),
+        "message": StringProperty(name="Message", default=""),
+        "error": StringProperty(name="Error", default=""),
+        "results_loaded": BoolProperty(name="Results Loaded", default=False),
+    }
 
 
 def register_slot(getter: Callable) -> None:

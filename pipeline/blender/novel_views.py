@@ -40,7 +40,7 @@ def _bpy():
 
 
 def _sibling(name: str):
-    """``pipeline.<name>`` when that module exists in this build, else ``None``."""
+    """``pipeline.blender.<name>`` when that module exists in this build, else ``None``."""
     try:
         return importlib.import_module(f"{__package__}.{name}")
     except ModuleNotFoundError as exc:
@@ -309,7 +309,7 @@ def preview_gaussian_render(scene, camera_obj, python: str = ""):
     :func:`pipeline.blender.gaussians.preview_through_camera` (a subprocess; headless it waits and
     returns the RGBA array, in the UI it returns the running job). ``None`` when the scene has no
     Gaussian object or the build has no Gaussian preview."""
-    module = _sibling("blender_gaussians")
+    module = _sibling("gaussians")
     if module is None or not hasattr(module, "preview_through_camera"):
         return None
     gaussians = next((o for o in scene.objects if module.is_gaussian_object(o)), None)

@@ -10,9 +10,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..core.capture import capture_to_dict, write_capture_json
+from ..core.capture import write_capture_json
 from ..core.errors import InputError, StageError
-from ..runner.workspace import Workspace, fingerprint
+from ..runner.workspace import Workspace
+from ..stages.base import record_scene_stage
 
 IMAGE_DIR_PROP = "poi_image_dir"
 QUERY_KIND_PROP = "poi_view_kind"
@@ -46,16 +47,14 @@ def export_scene_to_workspace(scene, workspace, *, image_dir: str = "") -> dict:
     if missing:
         raise InputError(missing[0], f"image not found ({len(missing)} of {len(capture.views)} missing)")
     write_capture_json(ws.capture_dir / "capture.json", capture)
-    ws.update_stage("capture", status="done", fingerprint=fingerprint(capture_to_dict(capture)),
-                    outputs=["capture/capture.json"], summary={"mapping": len(capture.views_of_kind("mapping")),
-                                                               "query": len(capture.views_of_kind("query")),
-                                                               "from": f"scene {scene.name!r}"})
+    record_scene_stage(ws, "capture", ["capture/capture.json"],
+                       {"mapping": len(capture.views_of_kind("mapping")), "query": len(capture.views_of_kind("query")),
+                        "from": f"scene {scene.name!r}"})
     novel = novel_capture(scene)
     novel.views = [v for v in novel.views]
     novel.points = novel.points[:0]
     write_capture_json(ws.novel_dir / "views.json", novel)
-    ws.update_stage("sample", status="done", fingerprint=fingerprint(capture_to_dict(novel)),
-                    outputs=["novel/views.json"], summary={"novel": len(novel.views), "from": "scene"})
+    record_scene_stage(ws, "sample", ["novel/views.json"], {"novel": len(novel.views), "from": "scene"})
     return {"mapping": len(capture.views_of_kind("mapping")), "query": len(capture.views_of_kind("query")),
             "novel": len(novel.views), "warnings": warnings}
 

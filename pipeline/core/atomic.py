@@ -11,49 +11,72 @@ import contextlib
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 
 
-def _file_mode() -> int:
+def _file_mode(path: Path) -> int:
+    """An existing target's permissions, else the usual ones for a new file (0666 less the umask)."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        pass
     umask = os.umask(0)
     os.umask(umask)
     return 0o666 & ~umask
 
 
+def _replace(tmp, path: Path) -> None:
+    for attempt in range(20):
+        try:
+            os.replace(tmp, path)
+            return
+        except PermissionError:  # Windows: a reader holds the target open for a moment
+            if os.name != "nt" or attempt == 19:
+                raise
+            time.sleep(0.01)
+
+
 @contextlib.contextmanager
-def atomic_path(path, suffix: str = ".tmp"):
+def atomic_path(path, suffix: str = ".tmp", *, durable: bool = True):
     """Yield a temporary path beside ``path``; on success it replaces ``path``, on failure it is
-    removed. ``suffix`` keeps writers that choose their format by extension happy (``.png``)."""
+    removed. ``suffix`` keeps writers that insist on an extension happy (``.blend``); prefer naming
+    the format to the writer, since readers that glob the folder (``*.png``) would see the
+    temporary file.
+    ``durable=False`` skips the fsync (frequent status files, where only atomicity matters).
+    The target keeps its permissions; a new one gets the usual ``0666 & ~umask``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
-        with open(tmp, "rb+") as f:  # the writer may have closed it: make its bytes durable
-            os.fsync(f.fileno())
-        os.chmod(tmp, _file_mode())  # mkstemp makes 0600
-        os.replace(tmp, path)
+        if durable:
+            with open(tmp, "rb+") as f:  # the writer may have closed it: make its bytes durable
+                os.fsync(f.fileno())
+        os.chmod(tmp, _file_mode(path))  # mkstemp makes 0600
+        _replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.remove(tmp)
         raise
 
 
-def write_bytes_atomic(path, data: bytes) -> Path:
-    with atomic_path(path) as tmp:
+def write_bytes_atomic(path, data: bytes, *, durable: bool = True) -> Path:
+    with atomic_path(path, durable=durable) as tmp:
         tmp.write_bytes(data)
     return Path(path)
 
 
-def write_text_atomic(path, text: str) -> Path:
-    return write_bytes_atomic(path, text.encode("utf-8"))
+def write_text_atomic(path, text: str, *, durable: bool = True) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"), durable=durable)
 
 
-def write_json_atomic(path, data, *, indent: int | None = 2, sort_keys: bool = True) -> Path:
-    """JSON (``default=str`` for paths and the like) written atomically."""
-    text = json.dumps(data, indent=indent, sort_keys=sort_keys, default=str)
-    return write_text_atomic(path, text)
+def write_json_atomic(path, data, *, indent: int | None = 2, sort_keys: bool = True, default=str,
+                      durable: bool = True) -> Path:
+    """JSON written atomically; ``default`` turns what JSON lacks (paths and the like) into values."""
+    text = json.dumps(data, indent=indent, sort_keys=sort_keys, default=default)
+    return write_text_atomic(path, text, durable=durable)
 
 
 def torch_save_atomic(obj, path) -> Path:
@@ -64,8 +87,9 @@ def torch_save_atomic(obj, path) -> Path:
     return Path(path)
 
 
-def save_image_atomic(path, image) -> Path:
-    """An 8-bit RGB(A) or grey image (numpy, HxW[xC]) as PNG/JPEG by the target's extension (Pillow)."""
+def save_image_atomic(path, image, *, format: str | None = None) -> Path:
+    """An 8-bit RGB(A) or grey image (numpy, HxW[xC]) as PNG/JPEG by the target's extension, or in
+    ``format`` (a Pillow format name) whatever the name (Pillow)."""
     import numpy as np
     from PIL import Image
 
@@ -73,6 +97,11 @@ def save_image_atomic(path, image) -> Path:
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
         arr = (np.clip(arr, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    with atomic_path(path, suffix=path.suffix or ".png") as tmp:
-        Image.fromarray(arr).save(tmp)
+    # The format by name, not by the temporary file's ending: a ".png" temporary file would match
+    # the "*.png" globs of readers (the report) while it is written or after a kill.
+    fmt = format or Image.registered_extensions().get(path.suffix.lower())
+    if fmt is None:
+        raise ValueError(f"{path}: no image format for the ending {path.suffix!r}")
+    with atomic_path(path) as tmp:
+        Image.fromarray(arr).save(tmp, format=fmt)
     return path

@@ -122,15 +122,9 @@ def capture_to_dict(capture: Capture) -> dict:
 
 def write_capture_json(path, capture: Capture) -> Path:
     """Write ``capture`` as JSON atomically. Relative image paths are relative to the file's folder."""
-    import json
-    import os
+    from .atomic import write_json_atomic
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(capture_to_dict(capture)))
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, capture_to_dict(capture), indent=None, sort_keys=False, default=None)
 
 
 def read_capture_json(path) -> Capture:
@@ -159,11 +153,14 @@ def read_capture_json(path) -> Capture:
             views.append(v)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(path, f"bad view entry ({exc})") from None
-    pts = np.array(data.get("points", []), dtype=np.float64).reshape(-1, 3)
-    return Capture(views=views, points=pts,
-                   colors=np.array(data.get("colors", []), dtype=np.uint8).reshape(-1, 3),
-                   point_ids=np.arange(1, len(pts) + 1),
-                   observation_counts=np.array(data.get("observation_counts", []), dtype=np.int32),
-                   point_errors=np.zeros(len(pts)),
-                   world_from_colmap=np.array(data.get("world_from_colmap", np.eye(4).tolist()), dtype=float),
-                   source=str(path), image_dir=str(path.parent))
+    try:
+        pts = np.array(data.get("points", []), dtype=np.float64).reshape(-1, 3)
+        return Capture(views=views, points=pts,
+                       colors=np.array(data.get("colors", []), dtype=np.uint8).reshape(-1, 3),
+                       point_ids=np.arange(1, len(pts) + 1),
+                       observation_counts=np.array(data.get("observation_counts", []), dtype=np.int32),
+                       point_errors=np.zeros(len(pts)),
+                       world_from_colmap=np.array(data.get("world_from_colmap", np.eye(4).tolist()), dtype=float),
+                       source=str(path), image_dir=str(path.parent))
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(path, f"bad points or colours ({exc})") from None

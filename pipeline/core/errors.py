@@ -15,5 +15,14 @@ class InputError(PoIError):
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
 
 
+class ConfigError(InputError):
+    """A bad setting: one line naming the key (``scene.query_every: expected ...``) and, when the
+    value came from a file, the file (``c.toml: scene.query_every: ...``)."""
+
+    def __init__(self, key: str, problem: str, path=None):
+        self.key = key
+        InputError.__init__(self, path, f"{key}: {problem}" if key else problem)
+
+
 class StageError(PoIError):
     """A pipeline stage cannot run (missing prerequisite, unsupported Blender version, ...)."""

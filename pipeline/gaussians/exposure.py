@@ -9,13 +9,12 @@ to match a given exposure.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from ..core.atomic import torch_save_atomic
 from ..core.errors import InputError
 
 HISTOGRAM_BINS = 10
@@ -108,19 +107,8 @@ def apply_affine(rgb: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
 
 def save_exposure_model(model: ExposureModel, path) -> Path:
     """Write the exposure model atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save({"format": "poi-exposure-1", "config": model.config(),
-                    "state_dict": model.state_dict()}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return torch_save_atomic({"format": "poi-exposure-1", "config": model.config(),
+                              "state_dict": model.state_dict()}, path)
 
 
 def load_exposure_model(path) -> ExposureModel:

@@ -15,14 +15,13 @@ torch); :func:`read_ply` / :func:`write_ply` convert to and from :class:`Gaussia
 """
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import atomic_path
 from ..core.errors import InputError
 
 SH_C0 = 0.28209479177387814
@@ -99,9 +98,12 @@ def _parse_header(path: Path, data: bytes):
             fmt = tok[1] if len(tok) > 1 else None
         elif tok[0] == "element" and len(tok) == 3:
             try:
-                elements.append((tok[1], int(tok[2]), []))
+                count = int(tok[2])
             except ValueError:
-                raise InputError(path, f"bad element line {line!r}") from None
+                raise InputError(path, f"bad element line {line!r}: the count is not a whole number") from None
+            if count < 0:
+                raise InputError(path, f"bad element line {line!r}: negative count {count}")
+            elements.append((tok[1], count, []))
         elif tok[0] == "property":
             if not elements:
                 raise InputError(path, f"property before any element: {line!r}")
@@ -109,6 +111,8 @@ def _parse_header(path: Path, data: bytes):
                 raise InputError(path, f"list property {tok[-1]!r} is not part of a Gaussian splat layout")
             if len(tok) != 3 or tok[1] not in _PLY_TYPES:
                 raise InputError(path, f"bad property line {line!r}")
+            if any(tok[2] == name for name, _ in elements[-1][2]):
+                raise InputError(path, f"property {tok[2]!r} appears twice in element {elements[-1][0]!r}")
             elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
         else:
             raise InputError(path, f"unknown PLY header line {line!r}")
@@ -148,7 +152,8 @@ def read_ply_arrays(path) -> GaussianArrays:
     need = count * dtype.itemsize
     have = len(data) - offset
     if have < need:
-        raise InputError(path, f"truncated: {count} vertices need {need} bytes of data, file has {max(have, 0)}")
+        raise InputError(path, f"truncated: {count} vertices need {need} bytes of data, file has {max(have, 0)} "
+                               "(or the header's vertex count is wrong)")
     rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
 
     def cols(*ns):
@@ -208,17 +213,9 @@ def write_ply_arrays(path, g: GaussianArrays, normals: bool = True) -> Path:
     assert col == len(names)
     header = "ply\nformat binary_little_endian 1.0\n" f"element vertex {N}\n"
     header += "".join(f"property float {n}\n" for n in names) + "end_header\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(np.ascontiguousarray(table, dtype="<f4").tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(np.ascontiguousarray(table, dtype="<f4").tobytes())
     return path
 
 

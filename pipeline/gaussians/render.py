@@ -238,11 +238,7 @@ def render_reference(model: GaussianModel, camera: PinholeCamera, R, t, *, backg
 def render_ply_to_file(ply_path, camera: PinholeCamera, R, t, out_path, *, backend: str = "auto",
                        background=(0.0, 0.0, 0.0), sh_degree: int | None = None) -> Path:
     """Render a ``.ply`` and write an 8-bit RGBA PNG (straight alpha) atomically; returns the path."""
-    import os
-    import tempfile
-
-    from PIL import Image
-
+    from ..core.atomic import save_image_atomic
     from .model import read_ply
 
     model = read_ply(ply_path)
@@ -251,17 +247,7 @@ def render_ply_to_file(ply_path, camera: PinholeCamera, R, t, out_path, *, backe
     with torch.no_grad():
         out = render(model, camera, R, t, backend=backend, background=background, sh_degree=sh_degree)
     rgba = torch.cat([out["rgb"], out["alpha"][..., None]], dim=-1).clamp(0, 1).cpu().numpy()
-    out_path = Path(out_path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.stem}.", suffix=".png", dir=out_path.parent)
-    os.close(fd)
-    try:
-        Image.fromarray(np.round(rgba * 255).astype(np.uint8), mode="RGBA").save(tmp, format="PNG")
-        os.replace(tmp, out_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return out_path
+    return save_image_atomic(out_path, np.round(rgba * 255).astype(np.uint8), format="PNG")
 
 
 def main(argv=None) -> int:

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,10 +24,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..core.atomic import torch_save_atomic
 from ..core.camera import PinholeCamera, resize_nearest
 from ..core.errors import InputError, StageError
-from .exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
-from .model import GaussianModel, read_ply, write_ply
+from .exposure import ExposureModel, luminance_histogram, save_exposure_model
+from .model import GaussianModel, write_ply
 
 SH_C0 = 0.28209479177387814
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
@@ -215,9 +214,14 @@ def training_size(camera: PinholeCamera, config: TrainConfig) -> tuple[int, int]
     return max(1, int(round(w))), max(1, int(round(h)))
 
 
-def load_image(path, size: tuple[int, int] | None = None) -> np.ndarray:
-    """An RGB image as float32 (H, W, 3) in [0, 1], resized (area filter) to ``size = (W, H)``."""
+def load_image(path, size: tuple[int, int] | None = None, camera: PinholeCamera | None = None,
+               camera_id=None) -> np.ndarray:
+    """An RGB image as float32 (H, W, 3) in [0, 1], resized (area filter) to ``size = (W, H)``.
+    With ``camera``, the file must be the camera's size or a uniform scaling of it
+    (:func:`pipeline.io.datasets.check_image_size`): resizing another one would stretch it."""
     import cv2
+
+    from ..io.datasets import check_image_size
 
     path = Path(path)
     if not path.is_file():
@@ -225,18 +229,24 @@ def load_image(path, size: tuple[int, int] | None = None) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise InputError(path, "cannot decode image (not a supported image file)")
+    if camera is not None:
+        check_image_size(path, bgr.shape[1], bgr.shape[0], camera, camera_id)
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     if size is not None and (rgb.shape[1], rgb.shape[0]) != tuple(size):
         rgb = cv2.resize(rgb, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
     return rgb.astype(np.float32) / 255.0
 
 
-def _as_float_image(img, size: tuple[int, int], name: str) -> np.ndarray:
+def _as_float_image(img, size: tuple[int, int], name: str, camera: PinholeCamera | None = None) -> np.ndarray:
     import cv2
+
+    from ..io.datasets import check_image_size
 
     a = np.asarray(img)
     if a.ndim != 3 or a.shape[2] < 3:
         raise InputError(name, f"image must be (H, W, 3), got shape {a.shape}")
+    if camera is not None:
+        check_image_size(name, a.shape[1], a.shape[0], camera)
     a = a[..., :3]
     a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32)
     if (a.shape[1], a.shape[0]) != tuple(size):
@@ -564,25 +574,10 @@ def render_with_exposure(model: GaussianModel, exposure_model: ExposureModel | N
 
 # ============================================================================ checkpoints
 
-def _atomic_torch_save(obj, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def save_checkpoint(path, *, iteration, params, optimizer, stats, exposure, exposure_optimizer,
                     config: TrainConfig, view_names, elapsed: float) -> Path:
     """Everything needed to continue a run, written atomically."""
-    return _atomic_torch_save({
+    return torch_save_atomic({
         "format": CHECKPOINT_FORMAT,
         "iteration": int(iteration),
         "params": {n: params[n].detach().clone() for n in PARAM_NAMES},
@@ -661,10 +656,10 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
             path = capture.image_path(v) if capture is not None else (Path(v.image_path) if v.image_path else None)
             if path is None:
                 raise InputError(v.name, "view has no image file")
-            img = load_image(path, (w, h))
+            img = load_image(path, (w, h), v.camera, v.camera_id)
         else:
             raw = images[v.name] if isinstance(images, dict) else images[i]
-            img = _as_float_image(raw, (w, h), v.name)
+            img = _as_float_image(raw, (w, h), v.name, v.camera)
         targets.append(torch.from_numpy(img))
     hists = [luminance_histogram(img) for img in targets]
     depth_targets = [None] * len(views)
@@ -829,7 +824,7 @@ def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, 
         w, h = training_size(v.camera, config)
         cam = v.camera.scaled(w, h)
         src = images[v.name] if isinstance(images, dict) else images[i]
-        target = _as_float_image(src, (w, h), v.name)
+        target = _as_float_image(src, (w, h), v.name, v.camera)
         out = render_with_exposure(model, exposure, cam, v.R, v.t, target, backend=config.backend,
                                    background=config.background)
         raw.append(psnr(out["rgb_raw"], target))
@@ -913,17 +908,9 @@ def run_job(params: dict, reporter) -> dict:
     if exposure is not None:
         result["exposure"] = str(save_exposure_model(exposure, out_dir / "exposure.pt"))
     if held:
-        images = [load_image(capture.image_path(v)) for v in held]
+        images = [load_image(capture.image_path(v), camera=v.camera, camera_id=v.camera_id) for v in held]
         ev = evaluate_views(model, exposure, held, images, config)
         result["heldout"] = {k: ev[k] for k in ("psnr", "psnr_exposure", "views")}
         reporter.log(f"held-out PSNR {ev['psnr']:.2f} dB ({ev['psnr_exposure']:.2f} dB exposure-matched), "
                      f"{len(held)} views")
     return {"status": "finished", **result}
-
-
-def load_trained(folder) -> tuple[GaussianModel, ExposureModel | None]:
-    """The model and exposure model a training job wrote into ``folder``."""
-    folder = Path(folder)
-    model = read_ply(folder / "model.ply")
-    exp_path = folder / "exposure.pt"
-    return model, (load_exposure_model(exp_path) if exp_path.exists() else None)

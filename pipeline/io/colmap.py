@@ -30,6 +30,15 @@ PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 MODEL_PARTS = ("cameras", "images", "points3D")
 COLMAP4_PARTS = ("rigs", "frames")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr", ".bmp", ".webp")
+# COLMAP stores sizes unsigned: a negative width in cameras.txt comes back as 2**64 - 5. No real
+# image is wider than this (Blender's resolution stops at 65536).
+MAX_IMAGE_SIDE = 1 << 20
+
+
+def _signed64(value: int) -> int:
+    """An unsigned 64-bit size as the signed number the user wrote (-5, not 18446744073709551611)."""
+    value = int(value)
+    return value - (1 << 64) if value >= 1 << 63 else value
 
 
 def _pycolmap():
@@ -129,8 +138,12 @@ def pinhole_part(camera, source: str = "") -> tuple[PinholeCamera, str | None]:
     if model in ("INVALID",) or camera.is_spherical():
         raise InputError(source, f"camera {camera.camera_id}: model {model} cannot be shown as a Blender pinhole camera")
     params = np.asarray(camera.params, dtype=np.float64)
-    if not np.all(np.isfinite(params)) or camera.width <= 0 or camera.height <= 0:
-        raise InputError(source, f"camera {camera.camera_id}: non-finite parameters or empty size")
+    for what, size in (("width", camera.width), ("height", camera.height)):
+        if not 0 < size <= MAX_IMAGE_SIDE:
+            raise InputError(source, f"camera {camera.camera_id}: {what} {_signed64(size)} is not a positive image size "
+                                     f"(1..{MAX_IMAGE_SIDE} pixels)")
+    if not np.all(np.isfinite(params)):
+        raise InputError(source, f"camera {camera.camera_id}: non-finite parameters {params.tolist()}")
     fidx = list(camera.focal_length_idxs())
     pidx = list(camera.principal_point_idxs())
     fx = params[fidx[0]]
@@ -231,6 +244,20 @@ def _check_text_cameras(path: Path, pycolmap) -> None:
                 raise InputError(path, f"line {lineno}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
             if tokens[1] not in known:
                 raise InputError(path, f"line {lineno}: unknown camera model {tokens[1]!r} (known: {', '.join(sorted(known))})")
+            for what, token in (("width", tokens[2]), ("height", tokens[3])):
+                try:
+                    size = int(token)
+                except ValueError:
+                    raise InputError(path, f"line {lineno}: camera {tokens[0]}: {what} {token!r} is not a whole number") from None
+                if not 0 < size <= MAX_IMAGE_SIDE:
+                    raise InputError(path, f"line {lineno}: camera {tokens[0]}: {what} {size} is not a positive image size "
+                                           f"(1..{MAX_IMAGE_SIDE} pixels)")
+            try:
+                params = [float(x) for x in tokens[4:]]
+            except ValueError:
+                raise InputError(path, f"line {lineno}: camera {tokens[0]}: a parameter is not a number") from None
+            if not all(math.isfinite(x) for x in params):
+                raise InputError(path, f"line {lineno}: camera {tokens[0]}: non-finite parameters {params}")
 
 
 def _explain_read_failure(model: ModelFiles, exc: Exception) -> InputError:
@@ -309,6 +336,16 @@ class _Reader:
         self.pos = end + 1
         return s
 
+    def count(self, what: str, min_record: int) -> int:
+        """A uint64 entry count, checked against the bytes left (each entry takes ``min_record``
+        bytes at least) before anything is allocated for it."""
+        (num,) = self.take("<Q", f"the {what} count")
+        left = len(self.data) - self.pos
+        if num * min_record > left:
+            raise InputError(self.path, f"truncated or corrupt: the header says {num} {what}s, which need at least "
+                                        f"{num * min_record} bytes, the file has {left} after the count")
+        return num
+
     def finish(self):
         if self.pos != len(self.data):
             raise InputError(self.path, f"{len(self.data) - self.pos} unexpected bytes after the last entry")
@@ -323,18 +360,22 @@ def _walk_binary(model: ModelFiles) -> None:
             mid = pycolmap.CameraModelId.__members__[name]
             nparams[int(mid.value)] = (name, len(pycolmap.Camera.create_from_model_name(1, name, 1.0, 2, 2).params))
     r = _Reader(model.files["cameras"])
-    (num,) = r.take("<Q", "the camera count")
+    num = r.count("camera", 24)
     camera_ids = set()
     for k in range(num):
-        cid, mid, _w, _h = r.take("<IiQQ", f"camera {k + 1} of {num}")
+        cid, mid, w, h = r.take("<IiQQ", f"camera {k + 1} of {num}")
         if mid not in nparams:
             raise InputError(r.path, f"camera {cid}: unknown camera model id {mid}")
+        for what, size in (("width", w), ("height", h)):
+            if not 0 < size <= MAX_IMAGE_SIDE:
+                raise InputError(r.path, f"camera {cid}: {what} {_signed64(size)} is not a positive image size "
+                                         f"(1..{MAX_IMAGE_SIDE} pixels)")
         r.skip(8 * nparams[mid][1], f"camera {cid}'s parameters")
         camera_ids.add(cid)
     r.finish()
 
     r = _Reader(model.files["images"])
-    (num,) = r.take("<Q", "the image count")
+    num = r.count("image", 73)  # id, pose, camera id, an empty name, the point count
     image_ids = set()
     for k in range(num):
         values = r.take("<I7dI", f"image {k + 1} of {num}")
@@ -349,7 +390,7 @@ def _walk_binary(model: ModelFiles) -> None:
     r.finish()
 
     r = _Reader(model.files["points3D"])
-    (num,) = r.take("<Q", "the point count")
+    num = r.count("point", 51)
     data, size, unpack = r.data, len(r.data), struct.Struct("<Q").unpack_from
     pos, starts, lengths = r.pos, np.empty(num, dtype=np.int64), np.empty(num, dtype=np.int64)
     for k in range(num):  # only the track lengths are read here: 51 fixed bytes, then 8 per element
@@ -378,7 +419,7 @@ def _walk_binary(model: ModelFiles) -> None:
 
     if "rigs" in model.files:
         r = _Reader(model.files["rigs"])
-        (num,) = r.take("<Q", "the rig count")
+        num = r.count("rig", 8)
         for k in range(num):
             rid, nsensors = r.take("<II", f"rig {k + 1} of {num}")
             if nsensors:
@@ -391,7 +432,7 @@ def _walk_binary(model: ModelFiles) -> None:
 
     if "frames" in model.files:
         r = _Reader(model.files["frames"])
-        (num,) = r.take("<Q", "the frame count")
+        num = r.count("frame", 68)
         for k in range(num):
             fid, _rig = r.take("<II", f"frame {k + 1} of {num}")
             r.skip(56, f"frame {fid}'s pose")

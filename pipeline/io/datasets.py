@@ -85,13 +85,40 @@ def load_7scenes(folder, frames=None, kind: str = "mapping", image_size: tuple[i
     return Capture(views=views, source=str(folder), image_dir=str(folder))
 
 
-def load_rgb(path) -> np.ndarray:
-    """An image file as an ``(H, W, 3)`` uint8 RGB array."""
+def image_fits_camera(width: int, height: int, camera: PinholeCamera) -> bool:
+    """True when a ``width x height`` image can be used with ``camera``: the camera's size, or a
+    uniform scaling of it (images downscaled for training: the aspect ratio agrees to a pixel)."""
+    W, H = int(camera.width), int(camera.height)
+    if (int(width), int(height)) == (W, H):
+        return True
+    return width > 0 and height > 0 and abs(int(width) * H - int(height) * W) <= max(W, H)
+
+
+def check_image_size(source, width: int, height: int, camera: PinholeCamera, camera_id=None) -> None:
+    """:class:`InputError` naming ``source`` (the image file or view) unless the image fits its
+    camera (:func:`image_fits_camera`). Every consumer resizes images to a working size derived
+    from the camera, so a uniformly scaled image keeps its intrinsics; any other size would
+    silently stretch it and break them."""
+    if camera is None:
+        raise InputError(source, "missing intrinsics for this image")
+    if image_fits_camera(width, height, camera):
+        return
+    which = f"camera {camera_id}" if camera_id is not None else "its camera"
+    raise InputError(source, f"image is {int(width)}x{int(height)} but {which} is {camera.width}x{camera.height}: "
+                             "another size and aspect ratio, so the intrinsics do not fit it (use the images "
+                             "the COLMAP model was made from, or a uniformly scaled copy)")
+
+
+def load_rgb(path, camera: PinholeCamera | None = None, camera_id=None) -> np.ndarray:
+    """An image file as an ``(H, W, 3)`` uint8 RGB array; with ``camera``, checked to fit it
+    (:func:`check_image_size`)."""
     import cv2
 
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, "cannot read image (missing or not an image)")
+    if camera is not None:
+        check_image_size(path, img.shape[1], img.shape[0], camera, camera_id)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -33,9 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +41,7 @@ import numpy as np
 import OpenEXR
 
 from .. import SOFTWARE_NAME, __version__
+from ..core.atomic import atomic_path
 from ..core.camera import PinholeCamera, camera_to_world_matrix, check_rotation, world_to_camera_matrix
 from ..core.errors import InputError
 
@@ -180,7 +179,7 @@ def upsample_cells(cells: np.ndarray, H: int, W: int, cell: int = CELL_SIZE, fil
 # ---------------------------------------------------------------- low-level writing
 
 def write_channels(path, header: dict, channels: dict) -> Path:
-    """Write one single-part EXR atomically (temp file in the same folder, then ``os.replace``).
+    """Write one single-part EXR atomically (:func:`pipeline.core.atomic.atomic_path`).
 
     ``channels`` maps full channel names to 2-D arrays; their dtypes choose the pixel type
     (float16 HALF, float32 FLOAT, uint32 UINT). Neither dict is modified, and every array is made
@@ -199,29 +198,15 @@ def write_channels(path, header: dict, channels: dict) -> Path:
     safe_header.pop("channels", None)
     safe_header.setdefault("compression", OpenEXR.ZIP_COMPRESSION)
     safe_header.setdefault("type", OpenEXR.scanlineimage)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        with OpenEXR.File(safe_header, safe_channels) as exr:
-            exr.write(tmp)
-        os.chmod(tmp, _file_mode(path))  # mkstemp makes 0600; keep the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_path(path) as tmp, OpenEXR.File(safe_header, safe_channels) as exr:
+        exr.write(str(tmp))  # the target keeps its permissions, a new file gets the usual ones
     return path
 
 
-def _file_mode(path: Path) -> int:
-    if path.exists():
-        return path.stat().st_mode & 0o777
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+def _reason(path: Path, exc: Exception) -> str:
+    """The bindings' message without the file name (the InputError names it already)."""
+    text = " ".join(str(exc).replace(f"'{path}'", "the file").replace(str(path), "the file").split())
+    return text or type(exc).__name__
 
 
 def _read_file(path) -> tuple[dict, dict]:
@@ -233,6 +218,8 @@ def _read_file(path) -> tuple[dict, dict]:
         if not OpenEXR.isOpenExrFile(str(path)):
             raise InputError(path, "not an OpenEXR file")
         with OpenEXR.File(str(path), separate_channels=True) as exr:
+            if not exr.parts:  # the bindings drop a part whose pixel data cannot be read
+                raise InputError(path, "truncated or damaged: its pixel data cannot be read")
             if len(exr.parts) != 1:
                 raise InputError(path, f"has {len(exr.parts)} parts; PoI view files are single-part")
             header = dict(exr.header())
@@ -240,7 +227,7 @@ def _read_file(path) -> tuple[dict, dict]:
     except InputError:
         raise
     except Exception as exc:  # the bindings raise RuntimeError / ValueError on damaged files
-        raise InputError(path, f"cannot be read as EXR ({exc})") from None
+        raise InputError(path, f"truncated or damaged: cannot be read as EXR ({_reason(path, exc)})") from None
     header.pop("channels", None)
     return header, channels
 
@@ -306,7 +293,7 @@ def _select(path, layers, found: dict) -> dict:
 
 def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None, reproj_error=None,
                    scene_coords=None, camera: PinholeCamera, R, t, stage: str = "render",
-                   layers=None, cell: int = CELL_SIZE) -> Path:
+                   layers=None, cell: int = CELL_SIZE, attributes: dict | None = None) -> Path:
     """Write one novel view as a layered EXR (atomically); returns the path.
 
     ``rgb`` (H, W, 3) linear colour (or (H, W, 4) with alpha); ``alpha``, ``depth`` (camera z, metres), ``poi`` (1 kept,
@@ -314,7 +301,8 @@ def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None,
     ``scene_coords`` (world metres) are (H, W, 3). Per-cell arrays (``ceil`` or ``floor`` of
     H/cell rows) are accepted for poi, reproj_error and scene_coords and written at full resolution.
     ``layers``: the set of layer names to write (default: every layer given); see ``LAYERS``.
-    ``stage`` is recorded as the writer of each layer in ``poiLayerStages``.
+    ``stage`` is recorded as the writer of each layer in ``poiLayerStages``. ``attributes``: extra
+    string header attributes (the render stage records what made the view in ``poiRenderKey``).
     """
     path = Path(path)
     W, H = int(camera.width), int(camera.height)
@@ -363,6 +351,7 @@ def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None,
         "worldToCamera": exr_world_to_camera(R, t),
         "worldToNDC": exr_world_to_ndc(camera, R, t),
     }
+    header.update({str(k): str(v) for k, v in (attributes or {}).items()})
     return write_channels(path, header, channels)
 
 
@@ -423,6 +412,23 @@ class ViewEXR:
     def size(self) -> tuple[int, int]:
         return image_size(self.header)
 
+    def layer(self, name: str) -> np.ndarray:
+        """The layer ``name`` (as in :attr:`layers`); :class:`InputError` naming the file and the
+        layers it has when it is missing, or when a known layer has the wrong number of channels
+        (Beauty: R, G, B and optionally A)."""
+        arr = self.layers.get(name)
+        if arr is None:
+            have = ", ".join(sorted(self.layers)) or "none"
+            raise InputError(self.path, f"no {name} layer (layers in this file: {have}); "
+                                        "render this view again")
+        if name in LAYERS:
+            wanted = (3, 4) if name == BEAUTY else (len(LAYERS[name][0]),)
+            got = 1 if arr.ndim == 2 else arr.shape[2]
+            if got not in wanted:
+                raise InputError(self.path, f"{name} layer has {got} channel(s), expected "
+                                            f"{' or '.join(str(n) for n in wanted)}")
+        return arr
+
     @property
     def poi_fraction(self) -> float | None:
         """Fraction of pixels kept by the PoI filter (None without a POI layer)."""
@@ -464,7 +470,7 @@ def read_header(path) -> dict:
     except InputError:
         raise
     except Exception as exc:
-        raise InputError(path, f"cannot be read as EXR ({exc})") from None
+        raise InputError(path, f"truncated or damaged: cannot be read as EXR ({_reason(path, exc)})") from None
     header["channels"] = [ch.name for ch in header.get("channels", [])]
     return header
 

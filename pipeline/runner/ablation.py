@@ -14,7 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from ..core.config import deep_merge
-from ..stages import _evaluate_job, _train_job, run_pipeline
+from ..stages import evaluate as evaluate_stage
+from ..stages import run_pipeline
+from ..stages import train as train_stage
+from ..stages.base import StageContext
 from .workspace import Workspace, write_json_atomic
 
 
@@ -70,8 +73,10 @@ def run_ablation(workspace, cfg: dict, modes=("base", "poa", "por", "poi"), seed
                 results[name] = json.loads(done.read_text())
             else:
                 print(f"[ablation] {name}", flush=True)
-                train = _train_job(sub, run_cfg, _PrintReporter(sub.scr_dir, name))
-                summary = _evaluate_job(sub, run_cfg, _PrintReporter(sub.eval_dir, name))
+                reporter = _PrintReporter(sub.root, name)
+                ctx = StageContext(sub, run_cfg, log=reporter.log, reporter=reporter)
+                train = train_stage.job(ctx)
+                summary = evaluate_stage.job(ctx)
                 results[name] = {"mode": mode, "seed": seed, "train": train, "eval": summary}
                 write_json_atomic(done, results[name])
             if mode == "poi":

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..core.config import build_config, deep_merge
+from ..core.config import build_config, deep_merge, load_config_file
 from ..core.errors import PoIError
 
 
@@ -28,11 +28,11 @@ def script_args(argv: list[str] | None = None) -> list[str]:
 
 # The demo command's own settings over the defaults (the demo room is small: SCR has time for a
 # longer schedule than on a real scene, and needs it: measured 87 cm at 1500, 31 cm at 5000).
-DEMO = {"scene": {"source": "demo", "name": "demo room"}, "scr": {"iterations": 5000}}
+DEMO = {"scene": {"source": "demo"}, "scr": {"iterations": 5000}}
 # Reduced sizes for CI and quick looks (--small).
 SMALL_DEMO = {
     "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
-    "gaussians": {"iterations": 300, "image_width": 96},
+    "gaussians": {"iterations": 300, "max_side": 96},
     "novel": {"count": 8},
     "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}},
 }
@@ -84,13 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args, extra: dict | None = None, use_workspace: bool = False) -> dict:
     """Defaults <- the workspace's saved config (``use_workspace``: single-stage and ablation
     commands go on with the settings the workspace was made with) <- config file <- ``extra``
-    (the command's own settings) <- ``--small`` <- ``--set``."""
+    (the command's own settings) <- ``--small`` <- ``--set``; validated: a bad value, an unknown
+    key or a corrupt saved config.json is a ConfigError (naming the file) before anything is written."""
     small = SMALL_DEMO if getattr(args, "small", False) else {}
     base = None
     if use_workspace and getattr(args, "workspace", None):
         saved = Path(args.workspace) / "config.json"
         if saved.is_file():
-            base = json.loads(saved.read_text())
+            base = load_config_file(saved)
     return build_config(getattr(args, "config", None), getattr(args, "overrides", []), deep_merge(extra or {}, small),
                         base=base)
 
@@ -133,13 +134,15 @@ def cmd_batch(args) -> int:
     if not scenes:
         raise PoIError(f"{spec_path}: no [[scene]] entries")
     out = Path(args.out)
-    rows = []
+    configs = []  # every scene's config is checked before the first scene runs
     for entry in scenes:
-        name = entry["name"]
         cfg_file = entry.get("config")
         if cfg_file and not Path(cfg_file).is_absolute():
             cfg_file = str(spec_path.parent / cfg_file)
-        cfg = build_config(cfg_file, entry.get("set", []))
+        configs.append(build_config(cfg_file, entry.get("set", [])))
+    rows = []
+    for entry, cfg in zip(scenes, configs):
+        name = entry["name"]
         print(f"=== scene {name}")
         t0 = time.perf_counter()
         try:
@@ -159,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(script_args(argv))
     try:
         return _dispatch(args)
-    except PoIError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except PoIError as exc:  # ConfigError included: one line, no traceback
+        print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         return 2
 
 

@@ -32,13 +32,13 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ..core.atomic import write_json_atomic as _write_json_atomic
 from ..core.errors import InputError, StageError
 
 # Job kind -> "module:function". A module named "pipeline.x" is resolved inside this package,
@@ -80,29 +80,10 @@ def write_json_atomic(path, obj, durable: bool = True) -> None:
     """Write ``obj`` as JSON to ``path`` atomically (temp file in the same folder + os.replace).
 
     ``durable`` also flushes the data to disk first (checkpoints); status updates skip that.
+    The job files' format (indent 1, keys in order, numpy values as lists) over
+    :func:`pipeline.core.atomic.write_json_atomic`.
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=1, default=_json_default)
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        for attempt in range(20):
-            try:
-                os.replace(tmp, path)
-                break
-            except PermissionError:  # Windows: a reader holds the file open for a moment
-                if os.name != "nt" or attempt == 19:
-                    raise
-                time.sleep(0.01)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    _write_json_atomic(path, obj, indent=1, sort_keys=False, default=_json_default, durable=durable)
 
 
 def read_json(path) -> dict | None:

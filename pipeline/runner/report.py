@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import save_image_atomic, write_text_atomic
 from .workspace import Workspace
 
 
@@ -29,14 +30,8 @@ def overlay_rejected(img: np.ndarray, poi: np.ndarray) -> np.ndarray:
 
 def write_mask_picture(path: Path, img: np.ndarray, poi: np.ndarray) -> Path:
     """A PNG of the PoI overlay for one view (what the add-on shows on the novel camera)."""
-    import cv2
-
-    path.parent.mkdir(parents=True, exist_ok=True)
     out = (np.clip(overlay_rejected(img, poi), 0, 1) * 255 + 0.5).astype(np.uint8)
-    tmp = path.with_name(".tmp_" + path.name)
-    cv2.imwrite(str(tmp), cv2.cvtColor(out, cv2.COLOR_RGB2BGR))
-    os.replace(tmp, path)
-    return path
+    return save_image_atomic(path, out)
 
 
 def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_width: int = 160) -> Path | None:
@@ -50,10 +45,11 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
     files = sorted(ws.exr_dir.glob("*.exr"))[:max_views]
     tiles = []
     for f in files:
-        layers = read_view_exr(f).layers
+        view = read_view_exr(f)
+        layers = view.layers
         if "POI" not in layers:
             continue
-        rgb = layers["Beauty"][..., :3]
+        rgb = view.layer("Beauty")[..., :3]
         img = linear_to_srgb(np.asarray(rgb, np.float32))
         poi = np.asarray(layers["POI"], np.float32)
         if poi.ndim == 3:
@@ -75,11 +71,7 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
     rows = [np.concatenate(tiles[i:i + cols] + [np.zeros_like(tiles[0])] * (cols - len(tiles[i:i + cols])), axis=1)
             for i in range(0, len(tiles), cols)]
     sheet = np.concatenate(rows, axis=0)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(".tmp_" + out_path.name)
-    cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    os.replace(tmp, out_path)
-    return out_path
+    return save_image_atomic(out_path, sheet)
 
 
 def _fmt(v, digits=2):
@@ -134,12 +126,7 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
             lines += [f"### {title}", "", f"![{title}]({os.path.relpath(p, ws.report_dir)})", ""]
     lines += ["", "## Files", "", f"- novel-view EXRs: `{ws.exr_dir}`", f"- per-frame poses and errors: `{ws.eval_dir / 'poses.csv'}`",
               f"- Blender scene: `{ws.blend_path}`", f"- manifest: `{ws.manifest_path}`", ""]
-    ws.report_dir.mkdir(parents=True, exist_ok=True)
-    out = ws.report_dir / "report.md"
-    tmp = out.with_name(".report.md.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, out)
-    return out
+    return write_text_atomic(ws.report_dir / "report.md", "\n".join(lines))
 
 
 def write_batch_table(out_dir: Path, rows: list[dict]) -> Path:

@@ -24,6 +24,11 @@ from ..core.camera import PinholeCamera
 from ..core.capture import View
 from .encoder import STRIDE, cell_centres, encode, resize_for_encoder, to_gray
 from ..core.errors import InputError
+from ..core.config import schema_default
+
+
+def _d(name: str):
+    return schema_default(f"scr.buffer.{name}")
 
 
 @dataclass
@@ -38,21 +43,23 @@ class ViewImage:
 
 @dataclass
 class BufferConfig:
-    image_height: int = 480
-    samples_per_image: int = 1024
+    """The ``scr.buffer`` table; defaults from :data:`pipeline.core.config.SCHEMA` (docs/config.md)."""
+
+    image_height: int = _d("image_height")
+    samples_per_image: int = _d("samples_per_image")
     # Augmented copies of each mapping image. 0 = auto: enough passes for ~target_entries mapping
     # entries, between 1 and max_passes (ACE fills its buffer by looping over the images; a small
     # capture seen at one random scale per image does not localise un-augmented queries).
-    passes: int = 0
-    target_entries: int = 300_000
-    max_passes: int = 16
-    aug_scale: float = 1.5
-    aug_rotation_deg: float = 15.0
-    aug_brightness: float = 0.1
-    aug_contrast: float = 0.1
-    novel_keep_probability: float = 0.5
-    alpha_threshold: float = 0.5
-    autocast: bool = True
+    passes: int = _d("passes")
+    target_entries: int = _d("target_entries")
+    max_passes: int = _d("max_passes")
+    aug_scale: float = _d("aug_scale")
+    aug_rotation_deg: float = _d("aug_rotation_deg")
+    aug_brightness: float = _d("aug_brightness")
+    aug_contrast: float = _d("aug_contrast")
+    novel_keep_probability: float = _d("novel_keep_probability")
+    alpha_threshold: float = _d("alpha_threshold")
+    autocast: bool = _d("autocast")
 
 
 @dataclass
@@ -133,7 +140,7 @@ def _pixels_of(item, image_root):
     p = Path(item.image_path)
     if not p.is_absolute() and image_root:
         p = Path(image_root) / p
-    return item, load_rgb(p), None
+    return item, load_rgb(p, item.camera, item.camera_id), None
 
 
 def resolved_passes(cfg: BufferConfig, n_mapping: int) -> int:

@@ -161,15 +161,14 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
 
 
 def resize_for_encoder(image: np.ndarray, camera: PinholeCamera, height: int, source: str = "image"):
-    """Resize an image to the working resolution; returns ``(gray (h, w), scaled camera)``."""
+    """Resize an image to the working resolution; returns ``(gray (h, w), scaled camera)``.
+    The image must be the camera's size or a uniform scaling of it (else :class:`InputError`)."""
     import cv2
 
-    if camera is None:
-        raise InputError(source, "missing intrinsics for this image")
+    from ..io.datasets import check_image_size
+
     img = np.asarray(image)
-    if img.shape[0] != camera.height or img.shape[1] != camera.width:
-        raise InputError(source, f"image is {img.shape[1]}x{img.shape[0]} but its intrinsics are for "
-                                 f"{camera.width}x{camera.height}")
+    check_image_size(source, img.shape[1] if img.ndim >= 2 else 0, img.shape[0] if img.ndim >= 2 else 0, camera)
     gray = to_gray(img)
     w, h = working_size(camera, height)
     if (w, h) != (gray.shape[1], gray.shape[0]):

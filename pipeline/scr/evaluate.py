@@ -7,13 +7,12 @@ localisation counts as infinite error.
 from __future__ import annotations
 
 import csv
-import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import atomic_path, write_json_atomic, write_text_atomic
 from ..core.camera import camera_centre, rotation_angle_deg
 
 THRESHOLDS = ((10.0, 5.0), (5.0, 5.0), (2.0, 2.0), (1.0, 1.0))  # (cm, deg)
@@ -36,12 +35,6 @@ def summarize(t_cm, r_deg) -> dict:
     for tc, rd in THRESHOLDS:
         out[f"recall_{tc:g}cm_{rd:g}deg"] = float(np.mean((t < tc) & (r < rd)))
     return out
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def evaluate(estimates, ground_truth: dict, out_dir=None, title: str = "") -> dict:
@@ -77,8 +70,8 @@ def evaluate(estimates, ground_truth: dict, out_dir=None, title: str = "") -> di
             w.writerow([r["name"], f"{r['translation_cm']:.4f}", f"{r['rotation_deg']:.4f}", r["inliers"],
                         r["correspondences"], f"{r['seconds']:.4f}", *[f"{x:.5f}" for x in r["est_centre"]],
                         *[f"{x:.5f}" for x in r["gt_centre"]]])
-        _atomic_write_text(out / "poses.csv", buf.getvalue())
-        _atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+        write_text_atomic(out / "poses.csv", buf.getvalue())
+        write_json_atomic(out / "summary.json", summary, sort_keys=False)
         plot_errors(rows, out / "errors.png", title)
     return summary
 
@@ -111,6 +104,5 @@ def plot_errors(rows, path: Path, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")

@@ -9,10 +9,15 @@ mapping camera centre.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from ..core.errors import InputError
+
+HEAD_STATE_KEYS = ("config", "mean", "weights")
 
 
 class SCRHead(nn.Module):
@@ -67,3 +72,44 @@ def head_state(head: SCRHead, half: bool = True) -> dict:
     weights = {k: (v.detach().half() if half and v.is_floating_point() and k != "mean" else v.detach().clone())
                for k, v in head.state_dict().items()}
     return {"config": dict(head.config), "mean": head.mean.detach().reshape(3).tolist(), "weights": weights}
+
+
+def _one_line(exc: Exception, limit: int = 300) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def load_head_file(path) -> dict:
+    """The state :func:`head_state` wrote to ``path`` (e.g. ``scr/head.pt``), checked: a missing,
+    truncated or foreign file, or weights that do not fit the head's settings, is an
+    :class:`InputError` naming it. ``head_from_state(load_head_file(p))`` is the head."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no trained SCR head here (file not found)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 -- zip, pickle and EOF errors come in many types
+        import zipfile
+
+        if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a cut one has no directory
+            reason = f"not a complete torch file ({path.stat().st_size} bytes, no archive directory at its end)"
+        else:
+            reason = _one_line(exc)
+        raise InputError(path, f"truncated or not a PoI SCR head: {reason}") from None
+    if not isinstance(state, dict):
+        raise InputError(path, f"not a PoI SCR head: holds a {type(state).__name__}, not a head state")
+    missing = [k for k in HEAD_STATE_KEYS if k not in state]
+    if missing:
+        raise InputError(path, f"not a PoI SCR head: missing {', '.join(missing)} (has {', '.join(map(str, state)) or 'nothing'})")
+    if not isinstance(state["config"], dict) or not isinstance(state["weights"], dict):
+        raise InputError(path, "not a PoI SCR head: 'config' and 'weights' must be dictionaries")
+    try:
+        head_from_state(state)  # a small MLP: building it is the only full check of the weights
+    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as exc:
+        raise InputError(path, f"not a PoI SCR head: its weights do not fit its settings ({_one_line(exc)})") from None
+    return state
+
+
+def load_head(path, device="cpu") -> SCRHead:
+    """The trained head in ``path`` (float32, eval mode, on ``device``); errors name the file."""
+    return head_from_state(load_head_file(path)).float().to(device).eval()

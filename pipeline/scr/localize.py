@@ -120,7 +120,7 @@ def localize(head, encoder, queries, image_root=None, image_height: int = 480, s
             if view.image_path is None:
                 raise InputError(view.name, "query has no image")
             p = Path(view.image_path)
-            rgb = load_rgb(Path(image_root) / p if image_root and not p.is_absolute() else p)
+            rgb = load_rgb(Path(image_root) / p if image_root and not p.is_absolute() else p, view.camera, view.camera_id)
         if view.camera is None:
             raise InputError(view.name, "missing intrinsics for this query")
         t0 = time.time()

@@ -8,20 +8,25 @@ import math
 
 import torch
 
-MIN_DEPTH = 0.1
-MAX_DEPTH = 1000.0
-MAX_REPROJECTION = 1000.0
-PSEUDO_DEPTH = 10.0
+from ..core.config import CONSTANTS, SCHEMA
+
+# ACE's fixed constants and the schedules' defaults: documented in the config schema (docs/config.md)
+MIN_DEPTH = CONSTANTS["scr.loss.min_depth"].value
+MAX_DEPTH = CONSTANTS["scr.loss.max_depth"].value
+MAX_REPROJECTION = CONSTANTS["scr.loss.max_reprojection"].value
+PSEUDO_DEPTH = CONSTANTS["scr.loss.pseudo_depth"].value
+_TAU_START, _TAU_END = SCHEMA["scr.tau_start"].default, SCHEMA["scr.tau_end"].default
+_W_MAX, _W_MIN = SCHEMA["scr.w_max"].default, SCHEMA["scr.w_min"].default
 
 
-def circle_tau(iteration: int, total: int, start: float = 50.0, end: float = 1.0) -> float:
+def circle_tau(iteration: int, total: int, start: float = _TAU_START, end: float = _TAU_END) -> float:
     """ACE's "circle" schedule of the tanh threshold: ``start + end`` px at 0, ``end`` px at ``total``."""
     w = min(max(iteration / max(total, 1), 0.0), 1.0)
     w = 1.0 - math.sqrt(max(0.0, 1.0 - w * w))
     return (1.0 - w) * start + end
 
 
-def novel_weight(iteration: int, total: int, w_max: float = 1.0, w_min: float = 0.01) -> float:
+def novel_weight(iteration: int, total: int, w_max: float = _W_MAX, w_min: float = _W_MIN) -> float:
     """PoI's linear decay of the novel-pixel loss weight, ``w_max`` -> ``w_min``."""
     frac = min(max(iteration / max(total, 1), 0.0), 1.0)
     return w_max - frac * (w_max - w_min)

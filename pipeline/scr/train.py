@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..core.config import DEFAULTS
+from ..core.atomic import torch_save_atomic
+from ..core.config import check_value, schema_default
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
 from ..core.errors import InputError
 from .poi_filter import MODES, PoIFilter
@@ -28,54 +29,64 @@ from .head import SCRHead, head_state
 from .loss import ace_loss, circle_tau, novel_weight, reprojection
 
 
+def _d(name: str):
+    return schema_default(f"scr.{name}")
+
+
 @dataclass
 class SCRConfig:
-    mode: str = "base"
-    encoder: str = "xfeat"
-    encoder_weights: str | None = None
+    """SCR training settings: the ``scr`` section of the config; every default comes from
+    :data:`pipeline.core.config.SCHEMA` (``scr.*``, docs/config.md)."""
+
+    mode: str = _d("mode")
+    encoder: str = _d("encoder")
+    encoder_weights: str | None = _d("encoder_weights")
     buffer: BufferConfig = field(default_factory=BufferConfig)
-    head_width: int = 256
-    head_blocks: int = 1
-    iterations: int = DEFAULTS["scr"]["iterations"]
-    batch_size: int = 5120
-    lr_max: float = 0.005
-    weight_decay: float = 0.01
-    tau_start: float = 50.0
-    tau_end: float = 1.0
-    w_max: float = 1.0
-    w_min: float = 0.01
-    tau_r: float = 10.0
+    head_width: int = _d("head_width")
+    head_blocks: int = _d("head_blocks")
+    iterations: int = _d("iterations")
+    batch_size: int = _d("batch_size")
+    lr_max: float = _d("lr_max")
+    weight_decay: float = _d("weight_decay")
+    tau_start: float = _d("tau_start")
+    tau_end: float = _d("tau_end")
+    w_max: float = _d("w_max")
+    w_min: float = _d("w_min")
+    tau_r: float = _d("tau_r")
     # The gate opens at the first iteration past warmup_fraction * iterations at which the mapping
     # pixels' median reprojection error (running average over batches) is below tau_r: before that
     # the head cannot tell a bad novel pixel from its own error, and a gate opened on a fixed
     # iteration rejects every novel pixel on short schedules. It opens at gate_latest_fraction at
     # the latest (and says so) when the mapping error never gets there.
-    warmup_fraction: float = 0.3
-    gate_latest_fraction: float = 0.8
+    warmup_fraction: float = _d("warmup_fraction")
+    gate_latest_fraction: float = _d("gate_latest_fraction")
     # poi: True keeps novel pixels out of training until the gate opens (they are first judged by a
     # head trained on mapping pixels only); False, the paper's way, trains them from the start
-    hold_novel_until_gate: bool = False
-    por_count: int | None = None
-    seed: int = 0
-    autocast: bool = True
-    checkpoint_every: int = 500
-    report_every: int = 50
-    device: str = "cpu"
-    threads: int = 2
+    hold_novel_until_gate: bool = _d("hold_novel_until_gate")
+    por_count: int | None = _d("por_count")
+    seed: int = _d("seed")
+    autocast: bool = _d("autocast")
+    checkpoint_every: int = _d("checkpoint_every")
+    report_every: int = _d("report_every")
+    device: str = _d("device")
+    threads: int = _d("threads")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SCRConfig":
         d = dict(d or {})
         buf = d.pop("buffer", {}) or {}
+        buf = dataclasses.asdict(buf) if isinstance(buf, BufferConfig) else dict(buf)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         bnames = {f.name for f in dataclasses.fields(BufferConfig)}
         if unknown or set(buf) - bnames:
             raise InputError("config", f"unknown settings {sorted(unknown | (set(buf) - bnames))}")
-        cfg = cls(buffer=buf if isinstance(buf, BufferConfig) else BufferConfig(**buf), **d)
-        if cfg.mode not in MODES:
-            raise InputError("config", f"mode must be one of {MODES}, not {cfg.mode!r}")
-        return cfg
+        if d.get("mode", cls.mode) not in MODES:
+            raise InputError("config", f"mode must be one of {MODES}, not {d['mode']!r}")
+        # types and ranges as the schema has them (a job's params are checked like a config)
+        d = {k: check_value(f"scr.{k}", v) for k, v in d.items()}
+        buf = {k: check_value(f"scr.buffer.{k}", v) for k, v in buf.items()}
+        return cls(buffer=BufferConfig(**buf), **d)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -110,12 +121,6 @@ class _NullReporter:
 
     def should_stop(self):
         return False
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _config_key(cfg: SCRConfig, names) -> str:
@@ -172,7 +177,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
                               device=cfg.device, progress=lambda d, t: bar.update(1))
         bar.close()
         if buffer_path is not None and rank == 0:
-            _atomic_torch_save(buffer.state(), buffer_path)
+            torch_save_atomic(buffer.state(), buffer_path)
         reporter.log(f"feature buffer: {len(buffer)} entries ({int(buffer.is_novel.sum())} novel)")
 
     earliest = int(cfg.warmup_fraction * cfg.iterations)
@@ -201,7 +206,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
 
     def save_checkpoint(it):
         if ckpt_path is not None and rank == 0:
-            _atomic_torch_save({"iteration": it, "head": head.state_dict(), "optimizer": opt.state_dict(),
+            torch_save_atomic({"iteration": it, "head": head.state_dict(), "optimizer": opt.state_dict(),
                                 "scheduler": sched.state_dict(), "generator": gen.get_state(),
                                 "filter": filt.state(), "history": history, "mapping_median": mapping_median},
                                ckpt_path)
@@ -271,7 +276,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     head.eval()
     exports = export_novel_views(head, encoder, buffer, filt, novel_views, cfg) if novel_views else []
     if workdir is not None and rank == 0:
-        _atomic_torch_save({**head_state(head), "scr_config": cfg.to_dict()}, workdir / "head.pt")
+        torch_save_atomic({**head_state(head), "scr_config": cfg.to_dict()}, workdir / "head.pt")
         save_checkpoint(N)
     return SCRResult("finished", head, N, history, filt.novel_total, filt.novel_kept, exports,
                      len(buffer), time.time() - t0, filt.warmup if filt.filtering and filt.warmup <= N else None)
@@ -316,34 +321,12 @@ def export_novel_views(head, encoder, buffer, filt, novel_views, cfg) -> list:
     return out
 
 
-def _novel_from_folder(folder) -> list:
-    """Novel views stored as ``*.npz`` (rgb, alpha, K (3x3), R, t, width, height) -- interim format."""
-    from ..core.camera import PinholeCamera
-    from ..core.capture import View
-
-    folder = Path(folder)
-    files = sorted(folder.glob("*.npz")) if folder.is_dir() else []
-    if not files:
-        raise InputError(folder, "no novel views (*.npz) found")
-    out = []
-    for p in files:
-        with np.load(p) as z:
-            try:
-                rgb, K = z["rgb"], z["K"]
-                cam = PinholeCamera(rgb.shape[1], rgb.shape[0], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-                out.append(ViewImage(View(p.stem, cam, z["R"], z["t"], kind="novel"), rgb,
-                                     z["alpha"] if "alpha" in z else None))
-            except KeyError as exc:
-                raise InputError(p, f"novel view lacks array {exc}") from None
-    return out
-
-
 def run_job(params: dict, reporter) -> dict:
     """Job entry point. ``params``: the mapping capture as ``"capture": capture.json`` (its
     mapping views; see ``capture.write_capture_json``) or ``"dataset_7scenes": folder`` with
-    optional ``"mapping_frames": [..]``; optional ``"novel_views"``: folder of ``*.npz`` (rgb,
-    alpha, K, R, t); ``"config"``: SCRConfig settings. Writes ``head.pt``, checkpoints and
-    ``poi/<view>.npz`` (mask, sampled, error, coords) under ``reporter.workdir``."""
+    optional ``"mapping_frames": [..]``; ``"config"``: SCRConfig settings. Mapping images only (novel
+    views and the PoI filter run through the pipeline's ``train`` stage). Writes ``head.pt`` and
+    checkpoints under ``reporter.workdir``."""
     from ..core.capture import read_capture_json
     from ..io.datasets import load_7scenes
 
@@ -358,22 +341,13 @@ def run_job(params: dict, reporter) -> dict:
         mapping = capture.views
     else:
         raise InputError("params", "missing 'capture' (capture.json) or 'dataset_7scenes' (folder)")
-    novel = _novel_from_folder(params["novel_views"]) if params.get("novel_views") else []
-    result = train_scr(cfg, mapping, novel, workdir=reporter.workdir, reporter=reporter,
-                       image_root=capture.image_dir)
+    result = train_scr(cfg, mapping, [], workdir=reporter.workdir, reporter=reporter, image_root=capture.image_dir)
     if result.status == "cancelled":
         return {"status": "cancelled", "iteration": result.iterations}
     workdir = Path(reporter.workdir)
-    out = workdir / "poi"
-    out.mkdir(exist_ok=True)
-    for e in result.novel_exports:
-        tmp = out / f".{e['name']}.tmp.npz"
-        np.savez_compressed(tmp, mask=e["mask"], sampled=e["sampled"], error=e["error"], coords=e["coords"])
-        os.replace(tmp, out / f"{e['name']}.npz")
     return {"status": "finished", "head": str(workdir / "head.pt"), "iterations": result.iterations,
             "poi_kept": result.poi_kept, "novel_total": result.novel_total, "poi_fraction": result.poi_fraction,
-            "final_loss": result.history[-1]["loss"] if result.history else None, "seconds": result.seconds,
-            "poi_exports": str(out)}
+            "final_loss": result.history[-1]["loss"] if result.history else None, "seconds": result.seconds}
 
 
 def _main(argv=None) -> int:

@@ -1,0 +1,100 @@
+"""Stage ``gaussians``: train the 3D Gaussian Splatting model on the mapping views (or import a .ply).
+
+Writes ``gaussians/model.ply`` (INRIA layout) and, when trained with exposure codes,
+``gaussians/exposure.pt``. Background job (torch); resumes from ``checkpoint-<key>.pt``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..core.capture import Capture
+from ..core.errors import InputError
+from ..runner.workspace import fingerprint
+from .base import Stage, StageContext, load_capture, run_in_job
+
+
+def registered_depths(capture: Capture, views) -> dict:
+    """Depth maps registered to the images, by view name: the demo room's exact depth
+    (:func:`pipeline.core.depth.depth_path`, metric camera z). Other captures have none."""
+    from ..core.depth import depth_path
+
+    out = {}
+    for v in views:
+        path = depth_path(capture.image_dir, v.name)
+        if path.is_file():
+            try:
+                out[v.name] = np.load(path)
+            except (OSError, ValueError) as exc:
+                raise InputError(path, f"not a readable depth map ({exc})") from None
+    return out
+
+
+def job(ctx: StageContext) -> dict:
+    from ..gaussians.model import read_ply, write_ply
+    from ..gaussians.train import TrainConfig, evaluate_views, load_image, train_gaussians
+
+    ws, reporter = ctx.ws, ctx.reporter
+    g = ctx.section("gaussians")
+    ws.gaussians_dir.mkdir(parents=True, exist_ok=True)
+    if g.get("ply"):
+        model = read_ply(g["ply"])
+        write_ply(ws.gaussians_ply, model)
+        return {"imported": str(g["ply"]), "gaussians": int(model.num_gaussians)}
+    capture = load_capture(ws)
+    it = int(g["iterations"])
+    # INRIA's schedule compressed to the run, but densifying no more often than every 50 steps
+    # (a 300-step run would otherwise densify every step and grow 80x) and capped in count.
+    tc = TrainConfig.for_iterations(it, sh_degree=int(g["sh_degree"]), backend=g["backend"], seed=int(g["seed"]),
+                                    max_side=int(g["max_side"]), num_threads=2,
+                                    checkpoint_every=max(100, it // 10), max_gaussians=int(g["max_gaussians"]),
+                                    densify_every=max(50, round(100 * it / 30_000)),
+                                    densify_from=max(50, round(500 * it / 30_000)),
+                                    lambda_depth=float(g.get("depth_weight", 0.0)))
+    # The checkpoint is keyed by the settings and the training views: a run with other settings
+    # starts afresh instead of resuming someone else's model.
+    key = fingerprint(g, sorted(v.name for v in capture.views_of_kind("mapping")))[:16]
+    for old in ws.gaussians_dir.glob("checkpoint*.pt"):
+        if old.name != f"checkpoint-{key}.pt":
+            old.unlink()
+    depths = None
+    if tc.lambda_depth > 0:
+        depths = registered_depths(capture, capture.views_of_kind("mapping")) or None
+        reporter.log(f"depth supervision: {len(depths)} of {len(capture.views_of_kind('mapping'))} mapping views "
+                     "have registered depth maps" if depths else
+                     "gaussians.depth_weight is set but the capture has no registered depth maps (only the demo "
+                     "room's exact depth qualifies; 7-Scenes depth is not registered to colour): trained without")
+    model, exposure, stats = train_gaussians(capture, tc, progress=reporter.progress, should_stop=reporter.should_stop,
+                                             log=reporter.log, checkpoint_path=ws.gaussians_dir / f"checkpoint-{key}.pt",
+                                             depths=depths)
+    if stats.get("status") == "cancelled":
+        return {"status": "cancelled"}
+    write_ply(ws.gaussians_ply, model)
+    exposure_path = ws.gaussians_dir / "exposure.pt"
+    if exposure is not None:
+        from ..gaussians.exposure import save_exposure_model
+
+        save_exposure_model(exposure, exposure_path)
+    elif exposure_path.exists():  # a previous model's exposure codes do not belong to this one
+        exposure_path.unlink()
+    result = {"gaussians": int(model.num_gaussians), "seconds": stats.get("seconds")}
+    queries = capture.views_of_kind("query")
+    if queries:  # held-out quality: the queries were never trained on
+        images = [load_image(capture.image_path(v), camera=v.camera, camera_id=v.camera_id) for v in queries]
+        result["heldout"] = evaluate_views(model, None, queries, images, tc)
+    return result
+
+
+def inputs(ctx: StageContext) -> list[Path]:
+    ply = ctx.section("gaussians").get("ply")
+    return [Path(ply).expanduser()] if ply else []
+
+
+def run(ctx: StageContext) -> dict:
+    r = run_in_job(ctx, "gaussians")
+    return {"outputs": ["gaussians/model.ply"], **r}
+
+
+STAGE = Stage("gaussians", run, sections=("gaussians",), depends=("capture",),
+              description="train (or import) the Gaussian model", job=job, inputs=inputs)

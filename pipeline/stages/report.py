@@ -1,0 +1,42 @@
+"""Stage ``report``: ``report/report.md`` (localisation table, PoI figures, pictures) and the
+scene's ``scene.blend`` (capture, novel cameras with their EXRs, the Gaussian object).
+
+The report reads the EXRs with the OpenEXR module, which must not load into a Blender binary (it
+clashes with Blender's own OpenEXR library): it is written by the job's Python; only the .blend is
+built in this process.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import Stage, StageContext, run_in_job
+
+
+def job(ctx: StageContext) -> dict:
+    from ..runner.report import write_report
+
+    ctx.reporter.progress(0, 1)
+    path = write_report(ctx.ws, ctx.config)
+    ctx.reporter.progress(1, 1)
+    return {"report": str(path)}
+
+
+def run(ctx: StageContext) -> dict:
+    ws = ctx.ws
+    path = Path(run_in_job(ctx, "report")["report"])
+    blend = None
+    try:
+        import bpy  # noqa: F401
+    except ImportError as exc:  # no bpy in this Python
+        ctx.log(f"[report] no .blend written ({exc})")
+    else:
+        from ..blender.workspace import save_workspace_blend
+
+        blend = save_workspace_blend(ws, ctx.config["scene"]["source"])
+    outputs = [str(path.relative_to(ws.root))]
+    if blend is not None:
+        outputs.append(str(Path(blend).relative_to(ws.root)))
+    return {"outputs": outputs, "report": str(path), "blend": str(blend) if blend else None}
+
+
+STAGE = Stage("report", run, sections=(), depends=("evaluate",), description="write the report and .blend", job=job)
