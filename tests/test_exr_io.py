@@ -344,3 +344,27 @@ def test_inspect_command_line_prints_layers_ranges_and_poi_fraction(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.io.exr", "inspect", str(path), str(bad)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and str(bad) in proc.stderr and "PoI fraction" in proc.stdout
+
+
+def test_string_attributes_are_read_without_the_openexr_module(tmp_path):
+    """pipeline.io.exr_header reads what OpenEXR wrote (Blender's process cannot load OpenEXR)."""
+    from pipeline.core.camera import PinholeCamera
+    from pipeline.io.exr import read_header, write_view_exr
+    from pipeline.io.exr_header import read_string_attribute, read_string_attributes
+
+    cam = PinholeCamera(8, 6, 10.0, 11.0, 4.0, 3.0)
+    path = write_view_exr(tmp_path / "v.exr", rgb=np.full((6, 8, 3), 0.5, np.float32), camera=cam,
+                          R=np.eye(3), t=np.zeros(3), attributes={"poiRenderKey": "abc123"})
+    header = read_header(path)
+    attrs = read_string_attributes(path)
+    assert attrs["poiRenderKey"] == "abc123" == read_string_attribute(path, "poiRenderKey")
+    strings = {k: v for k, v in header.items() if isinstance(v, str)}
+    assert strings and all(attrs[k] == v for k, v in strings.items())
+    assert read_string_attribute(path, "nosuch") is None
+    bad = tmp_path / "bad.exr"
+    bad.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(InputError, match="bad.exr: truncated or damaged EXR header"):
+        read_string_attributes(bad)
+    (tmp_path / "n.exr").write_bytes(b"not an exr")
+    with pytest.raises(InputError, match="not an OpenEXR file"):
+        read_string_attributes(tmp_path / "n.exr")

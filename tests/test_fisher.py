@@ -203,11 +203,11 @@ def test_fisher_strategy_end_to_end_obeys_the_rendered_constraints():
 
 
 def test_fisher_job_entry_writes_the_picked_views(tmp_path):
-    """The background job's entry point (``fisher.run_job``), run in-process with the real job reporter
+    """The background job's entry point (``sampling.run_fisher_job``), run in-process with the real job reporter
     and a real .ply: reads its input file, writes the picked views atomically, reports progress."""
     import json
 
-    from pipeline.views.fisher import run_job, write_fisher_job_input
+    from pipeline.views.sampling import run_fisher_job as run_job, write_fisher_job_input
     from pipeline.gaussians.model import write_ply
     from pipeline.runner.job import JobReporter
     from pipeline.views.sampling import views_from_json

@@ -206,6 +206,35 @@ def _render_summary(ws):
     return json.loads((ws / "manifest.json").read_text())["stages"]["render"]["summary"]
 
 
+def test_status_says_which_stages_are_current_and_why_the_others_are_not(rk_ws):
+    ws, _ = rk_ws
+    proc = _cli("status", "-w", str(ws))
+    assert proc.returncode == 0, proc.stderr
+    lines = {line.split()[0]: line for line in proc.stdout.splitlines() if line.strip()}
+    assert list(lines) == ["capture", "gaussians", "sample", "render", "train", "evaluate", "report"]
+    for name in ("capture", "gaussians", "sample", "render"):
+        assert lines[name].split()[1] == "done" and lines[name].endswith("current"), lines[name]
+    assert lines["train"].endswith("to run: it has not run yet")
+    proc = _cli("status", "-w", str(ws), "--set", "render.backend=cpu")
+    lines = {line.split()[0]: line for line in proc.stdout.splitlines() if line.strip()}
+    assert lines["render"].endswith("to run: its settings changed (render)") and lines["sample"].endswith("current")
+
+
+def test_currency_is_judged_without_the_openexr_module(rk_ws):
+    """Blender's process decides whether stages are current but must never load the pip OpenEXR
+    module (it crashes Blender): the whole check runs here with OpenEXR blocked."""
+    ws, _ = rk_ws
+    code = ("import json, sys; sys.modules['OpenEXR'] = None\n"
+            "from pipeline.core.config import build_config\n"
+            "from pipeline.stages import stage_status\n"
+            f"cfg = build_config(base=json.load(open({str(ws / 'config.json')!r})))\n"
+            f"print(json.dumps(stage_status({str(ws)!r}, cfg)))\n")
+    proc = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    status = dict(json.loads(proc.stdout))
+    assert status["render"] is None and status["capture"] is None
+
+
 def test_rerender_follows_the_views_and_the_model_and_nothing_else(rk_ws):
     ws, conf = rk_ws
     views, poses = _views(ws), _exr_poses(ws)

@@ -225,7 +225,7 @@ def start_fisher_job(scene, slot, settings: SamplingSettings, model_path, workdi
     Checks the input first: on bad input it raises and starts nothing.
     """
     from . import jobs as blender_jobs
-    from ..views.fisher import write_fisher_job_input
+    from ..views.sampling import write_fisher_job_input
 
     capture = scene_capture(scene)
     if not capture.views:

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from ..core.capture import write_capture_json
-from ..core.errors import InputError, StageError
+from ..core.errors import InputError
 from ..runner.workspace import Workspace
 from ..stages.base import record_scene_stage
 

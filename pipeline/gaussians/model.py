@@ -15,14 +15,17 @@ torch); :func:`read_ply` / :func:`write_ply` convert to and from :class:`Gaussia
 """
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..core.atomic import atomic_path
 from ..core.errors import InputError
+
+if TYPE_CHECKING:
+    import torch
 
 SH_C0 = 0.28209479177387814
 MAX_SH_DEGREE = 3

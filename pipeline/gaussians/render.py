@@ -36,11 +36,11 @@ import numpy as np
 import torch
 
 from ..core.camera import PinholeCamera
+from .depth import DEPTH_ALPHA_MIN, normalise_depth  # noqa: F401 (re-exported)
 from .model import GaussianModel
 
 BACKENDS = ("auto", "cpu", "gsplat")
 EPS_2D = 0.3
-DEPTH_ALPHA_MIN = 1e-6
 
 _SH_C0 = 0.28209479177387814
 _SH_C1 = 0.4886025119029199
@@ -169,12 +169,6 @@ def _as_background(background, dtype, device) -> torch.Tensor:
     if bg.numel() != 3:
         raise ValueError("background must be one value or three (r, g, b)")
     return bg
-
-
-def normalise_depth(depth_sum: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """Expected depth ``depth_sum / alpha`` where ``alpha > 1e-6``, else 0 (see module doc)."""
-    hit = alpha > DEPTH_ALPHA_MIN
-    return torch.where(hit, depth_sum / torch.where(hit, alpha, torch.ones_like(alpha)), torch.zeros_like(alpha))
 
 
 def render(model: GaussianModel, camera: PinholeCamera, R, t, *, backend: str = "auto", background=(0.0, 0.0, 0.0),

@@ -24,7 +24,7 @@ def render_gsplat(model: GaussianModel, camera: PinholeCamera, R, t, *, backgrou
         from gsplat import rasterization
     except Exception as exc:  # ImportError, or a broken CUDA extension
         raise StageError(f"the gsplat backend needs the gsplat package (pip install gsplat==1.5.3): {exc}") from exc
-    from .render import normalise_depth
+    from .depth import normalise_depth
 
     dev, dt = model.means.device, model.means.dtype
     if dev.type != "cuda":

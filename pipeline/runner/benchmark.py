@@ -57,7 +57,7 @@ def bench_scene(name: str, ws_root: Path, cfg: dict) -> dict:
 
 
 def run_benchmark(args) -> int:
-    from .cli import DEMO, SMALL_DEMO
+    from .presets import DEMO, SMALL_DEMO
 
     root = Path(args.workspace_root)
     base = SMALL_DEMO if args.small else {}

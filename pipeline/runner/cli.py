@@ -18,24 +18,13 @@ from pathlib import Path
 
 from ..core.config import build_config, deep_merge, load_config_file
 from ..core.errors import PoIError
+from .presets import DEMO, SMALL_DEMO  # noqa: F401 (re-exported)
 
 
 def script_args(argv: list[str] | None = None) -> list[str]:
     """The script's own arguments: after ``--`` under Blender, else everything after argv[0]."""
     argv = list(sys.argv if argv is None else argv)
     return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
-
-
-# The demo command's own settings over the defaults (the demo room is small: SCR has time for a
-# longer schedule than on a real scene, and needs it: measured 87 cm at 1500, 31 cm at 5000).
-DEMO = {"scene": {"source": "demo"}, "scr": {"iterations": 5000}}
-# Reduced sizes for CI and quick looks (--small).
-SMALL_DEMO = {
-    "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
-    "gaussians": {"iterations": 300, "max_side": 96},
-    "novel": {"count": 8},
-    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}},
-}
 
 
 def _common(p: argparse.ArgumentParser, workspace_required: bool = True) -> None:
@@ -59,8 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     for name in STAGE_NAMES:
         p = sub.add_parser(name, help=f"run the '{name}' stage only")
         _common(p)
-    p = sub.add_parser("status", help="show what ran in a workspace")
+    p = sub.add_parser("status", help="show what ran in a workspace and which stages are current")
     p.add_argument("--workspace", "-w", required=True)
+    p.add_argument("--config", "-c", help="judge currency against these options (default: the workspace's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p = sub.add_parser("batch", help="run many scenes and collect their results into one table")
     p.add_argument("scenes", help="TOML/JSON file: [[scene]] entries with name, config and/or set = [...]")
     p.add_argument("--out", required=True, help="folder for the workspaces and the table")
@@ -110,18 +101,23 @@ def print_outputs(ws_root: Path) -> None:
 
 
 def cmd_status(args) -> int:
+    """Every stage in pipeline order: its last run, and whether it is current (else why not)."""
+    from ..stages import stage_status
     from .workspace import Workspace
 
-    m = Workspace(args.workspace).read_manifest()
-    for name, e in m.get("stages", {}).items():
-        print(f"{name:10s} {e.get('status', '?'):8s} {e.get('seconds', 0):8.1f} s  {json.dumps(e.get('summary', {}))[:100]}")
+    ws = Workspace(args.workspace)
+    m = ws.read_manifest()
+    cfg = config_from_args(args, use_workspace=True)
+    for name, reason in stage_status(ws.root, cfg):
+        e = m["stages"].get(name, {})
+        state = "current" if reason is None else f"to run: {reason}"
+        print(f"{name:10s} {e.get('status', '-'):8s} {e.get('seconds', 0) or 0:8.1f} s  {state}")
     return 0
 
 
 def cmd_batch(args) -> int:
-    from ..core.config import load_config_file
-    from .report import write_batch_table
     from ..stages import run_pipeline
+    from .report import write_batch_table
 
     spec_path = Path(args.scenes)
     try:

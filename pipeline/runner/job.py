@@ -48,7 +48,7 @@ JOB_KINDS = {
     "gaussian_train": "pipeline.gaussians.train:run_job",
     "count_test": "pipeline.runner.job:_count_test_job",
     "stage": "pipeline.stages:run_stage_job",  # the torch part of a pipeline stage (pipeline/stages/)
-    "fisher_views": "pipeline.views.fisher:run_job",
+    "fisher_views": "pipeline.views.sampling:run_fisher_job",
     "pipeline": "pipeline.stages:run_pipeline_job",  # several stages for the add-on (pipeline/blender/pipeline_job.py)
 }
 

@@ -22,7 +22,7 @@ import torch
 
 from ..core.camera import PinholeCamera
 from ..core.capture import View
-from .encoder import STRIDE, cell_centres, encode, resize_for_encoder, to_gray
+from .encoder import STRIDE, encode, resize_for_encoder
 from ..core.errors import InputError
 from ..core.config import schema_default
 

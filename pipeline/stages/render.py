@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.capture import View
-from ..core.color import linear_to_srgb, srgb_to_linear  # noqa: F401 (linear_to_srgb: re-exported)
+from ..core.color import srgb_to_linear
 from ..core.errors import InputError
 from ..runner.workspace import fingerprint
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
@@ -29,13 +29,14 @@ def view_render_key(view: View, model_key: str | None, render_cfg: dict) -> str:
 
 
 def existing_key(path) -> str | None:
-    """The render key recorded in an EXR's header (None: missing, unreadable, or written before keys)."""
-    from ..io.exr import read_header
+    """The render key recorded in an EXR's header (None: missing, unreadable, or written before
+    keys). Read without the OpenEXR module: this runs in Blender's process too."""
+    from ..io.exr_header import read_string_attribute
 
     if not path.is_file():
         return None
     try:
-        return read_header(path).get(RENDER_KEY_ATTR)
+        return read_string_attribute(path, RENDER_KEY_ATTR)
     except InputError:
         return None
 

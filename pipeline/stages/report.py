@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..blender import have_bpy
 from .base import Stage, StageContext, run_in_job
 
 
@@ -25,10 +26,8 @@ def run(ctx: StageContext) -> dict:
     ws = ctx.ws
     path = Path(run_in_job(ctx, "report")["report"])
     blend = None
-    try:
-        import bpy  # noqa: F401
-    except ImportError as exc:  # no bpy in this Python
-        ctx.log(f"[report] no .blend written ({exc})")
+    if not have_bpy():
+        ctx.log("[report] no .blend written (this Python has no bpy module)")
     else:
         from ..blender.workspace import save_workspace_blend
 

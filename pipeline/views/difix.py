@@ -29,8 +29,8 @@ import torch
 from tqdm import tqdm
 
 from ..core.errors import InputError, StageError
-from .refine import (DIFIX_LICENCE, Refiner, batches, from_model_size, model_size, resize_image,
-                     to_model_size)
+from .refiner_base import (DIFIX_LICENCE, Refiner, batches, from_model_size, model_size, resize_image,
+                           to_model_size)
 
 DEFAULT_MODEL = "nvidia/difix"
 DEFAULT_PROMPT = "remove degradation"

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..core.capture import View
 from ..core.errors import StageError
-from .sampling import _progress, render_camera
+from .common import progress_bar, render_camera
 
 FISHER_PARAMETERS = ("means", "sh", "log_scales", "opacity_logits")
 # Candidate Fisher vectors are kept in memory as bfloat16 (fp32 range, 3 significant digits).
@@ -91,7 +91,7 @@ def select_next_best_views(model, train_views: list[View], candidates: list[View
                          f"(budget {memory_budget / 1024**3:.1f} GiB)")
     kw = dict(render_fn=render_fn, long_side=long_side, probes=probes)
     H_train = torch.zeros(n_params, dtype=torch.float64)
-    bar = _progress(len(train_views) + len(candidates), "Fisher information", progress)
+    bar = progress_bar(len(train_views) + len(candidates), "Fisher information", progress)
     for i, v in enumerate(train_views):
         H_train += view_fisher(model, v, seed=_probe_seed(seed, i), **kw).double()
         bar.update(1)
@@ -111,49 +111,3 @@ def select_next_best_views(model, train_views: list[View], candidates: list[View
         available[best] = False
         H_train += H_cand[best].double()
     return (picked, picked_scores) if return_scores else picked
-
-
-# ---------------------------------------------------------------- background job
-
-def write_fisher_job_input(path, capture, settings, keep=()) -> None:
-    """The input file of a ``run_job`` call: mapping views, sparse points, kept views, settings."""
-    import dataclasses
-
-    from ..runner.job import write_json_atomic
-    from .sampling import views_to_json
-
-    write_json_atomic(path, {"source": capture.source, "views": views_to_json(capture.views_of_kind("mapping")),
-                             "points": np.asarray(capture.points, float).reshape(-1, 3).tolist(),
-                             "keep": views_to_json(list(keep)), "settings": dataclasses.asdict(settings)})
-
-
-def run_job(params: dict, reporter) -> dict:
-    """Job kind for :mod:`pipeline.runner.job`: Fisher sampling in a background process.
-
-    ``params``: ``input`` (from :func:`write_fisher_job_input`), ``model`` (Gaussian .ply) and
-    ``output`` (JSON list of the picked novel views, written atomically).
-    """
-    import json
-    from pathlib import Path
-
-    import torch
-
-    from ..core.capture import Capture
-    from ..core.errors import InputError
-    from ..gaussians.model import read_ply
-    from ..runner.job import write_json_atomic
-    from .sampling import SamplingSettings, sample_novel_views, views_from_json, views_to_json
-
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
-    data = json.loads(Path(params["input"]).read_text())
-    model_path = params.get("model")
-    if not model_path or not Path(model_path).is_file():
-        raise InputError(model_path or "model", "Fisher sampling needs a Gaussian model (.ply): no such file")
-    capture = Capture(views=views_from_json(data["views"]), points=np.asarray(data["points"], float).reshape(-1, 3),
-                      source=data.get("source", ""))
-    settings = SamplingSettings(**data["settings"])
-    reporter.log(f"Fisher sampling: {settings.count} views from {settings.candidates} candidates")
-    views = sample_novel_views(capture, settings, keep=views_from_json(data["keep"]), model=read_ply(model_path),
-                               progress=lambda step, total: reporter.progress(step, total))
-    write_json_atomic(params["output"], views_to_json(views))
-    return {"status": "finished", "output": str(params["output"]), "count": len(views)}

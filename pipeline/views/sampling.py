@@ -23,10 +23,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..core.camera import PinholeCamera, matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix
+from ..core.camera import matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix
 from ..core.capture import Capture, View
 from ..core.config import DEFAULTS
 from ..core.errors import InputError
+from .common import progress_bar, render_camera, views_from_json, views_to_json  # noqa: F401 (re-exported)
 
 STRATEGIES = ("neighbourhood", "fisher")
 NOVEL_NAME_FORMAT = "novel_{:05d}"
@@ -186,12 +187,6 @@ def sparse_geometry(points: np.ndarray | None, view: View) -> tuple[float, float
     return float(z[inside].min()), len(occupied) / COVERAGE_GRID**2
 
 
-def render_camera(camera: PinholeCamera, long_side: int) -> PinholeCamera:
-    """``camera`` scaled so its longer side has ``long_side`` pixels (never enlarged)."""
-    s = min(1.0, long_side / max(camera.width, camera.height))
-    return camera.scaled(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
-
-
 def rendered_geometry(model, view: View, render_fn=None, long_side: int = 64) -> tuple[float, float]:
     """Nearest rendered depth where the model is opaque (alpha > 0.5) and mean accumulated opacity."""
     import torch
@@ -265,7 +260,7 @@ def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, 
     table = neighbour_table(anchors, neighbours, rotation_weight)
     accepted: list[View] = []
     reasons: Counter = Counter()
-    bar = _progress(count, "sampling novel views", progress)
+    bar = progress_bar(count, "sampling novel views", progress)
     tries = 0
     while len(accepted) < count and tries < max_tries:
         tries += 1
@@ -361,56 +356,45 @@ def frustum_counts(points: np.ndarray, views: list[View], near: float = 1e-6) ->
     return counts
 
 
-# ---------------------------------------------------------------- serialisation (job files)
+# ---------------------------------------------------------------- background job
 
-def views_to_json(views: list[View]) -> list[dict]:
-    """Plain-JSON form of views (for background-job files)."""
-    out = []
-    for v in views:
-        c = v.camera
-        out.append({"name": v.name, "kind": v.kind, "camera_id": v.camera_id,
-                    "camera": [c.width, c.height, c.fx, c.fy, c.cx, c.cy],
-                    "R": np.asarray(v.R).tolist(), "t": np.asarray(v.t).tolist()})
-    return out
+def write_fisher_job_input(path, capture, settings, keep=()) -> None:
+    """The input file of a ``run_job`` call: mapping views, sparse points, kept views, settings."""
+    import dataclasses
 
+    from ..runner.job import write_json_atomic
 
-def views_from_json(items: list[dict]) -> list[View]:
-    views = []
-    for d in items:
-        w, h, fx, fy, cx, cy = d["camera"]
-        views.append(View(d["name"], PinholeCamera(int(w), int(h), fx, fy, cx, cy), d["R"], d["t"],
-                          camera_id=d.get("camera_id"), kind=d.get("kind", "novel")))
-    return views
+    write_json_atomic(path, {"source": capture.source, "views": views_to_json(capture.views_of_kind("mapping")),
+                             "points": np.asarray(capture.points, float).reshape(-1, 3).tolist(),
+                             "keep": views_to_json(list(keep)), "settings": dataclasses.asdict(settings)})
 
 
-# ---------------------------------------------------------------- progress
+def run_fisher_job(params: dict, reporter) -> dict:
+    """Job kind for :mod:`pipeline.runner.job`: Fisher sampling in a background process.
 
-def _progress(total: int, desc: str, enabled):
-    """tqdm bar when ``enabled`` is True; a callable ``enabled(step, total)`` gets the same updates."""
-    if callable(enabled):
-        return _CallbackProgress(total, enabled)
-    if enabled:
-        from tqdm import tqdm
+    ``params``: ``input`` (from :func:`write_fisher_job_input`), ``model`` (Gaussian .ply) and
+    ``output`` (JSON list of the picked novel views, written atomically).
+    """
+    import json
+    from pathlib import Path
 
-        return tqdm(total=total, desc=desc, unit="view")
-    return _NoProgress()
+    import torch
 
+    from ..core.capture import Capture
+    from ..core.errors import InputError
+    from ..gaussians.model import read_ply
+    from ..runner.job import write_json_atomic
 
-class _NoProgress:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
-
-class _CallbackProgress:
-    def __init__(self, total, callback):
-        self.total, self.step, self.callback = total, 0, callback
-
-    def update(self, n=1):
-        self.step += n
-        self.callback(self.step, self.total)
-
-    def close(self):
-        pass
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
+    data = json.loads(Path(params["input"]).read_text())
+    model_path = params.get("model")
+    if not model_path or not Path(model_path).is_file():
+        raise InputError(model_path or "model", "Fisher sampling needs a Gaussian model (.ply): no such file")
+    capture = Capture(views=views_from_json(data["views"]), points=np.asarray(data["points"], float).reshape(-1, 3),
+                      source=data.get("source", ""))
+    settings = SamplingSettings(**data["settings"])
+    reporter.log(f"Fisher sampling: {settings.count} views from {settings.candidates} candidates")
+    views = sample_novel_views(capture, settings, keep=views_from_json(data["keep"]), model=read_ply(model_path),
+                               progress=lambda step, total: reporter.progress(step, total))
+    write_json_atomic(params["output"], views_to_json(views))
+    return {"status": "finished", "output": str(params["output"]), "count": len(views)}

@@ -1,0 +1,145 @@
+"""The refiner interface and the image helpers that every backend shares (bpy-free; numpy, cv2
+imported where used, so the UI can import the registry in :mod:`pipeline.views.refine`)."""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Iterable, Sequence
+
+from ..core.errors import InputError, StageError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# ---------------------------------------------------------------- licences shown to users
+
+DIFIX_LICENCE = (
+    "Difix3D+ weights (nvidia/difix, nvidia/difix_ref) are published by NVIDIA for non-commercial "
+    "research use only (see the model card on Hugging Face; the repository may ask you to accept "
+    "the terms). They are fine-tuned from Stability AI's SD-Turbo, whose own licence also applies. "
+    "PoI does not ship these weights: you obtain them and are responsible for complying."
+)
+
+# ---------------------------------------------------------------- interface
+
+
+class Refiner:
+    """Base class of refinement backends.
+
+    Subclasses implement :meth:`_refine_batch` on images already validated and clipped to 0..1.
+    """
+
+    name: str = ""
+    licence: str | None = None
+    #: whether the backend makes use of reference views
+    uses_references: bool = False
+
+    def refine(self, images: Sequence[np.ndarray], references: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+        """Refined copies of ``images`` (``H x W x 3`` float32 in 0..1, same sizes as the inputs).
+
+        ``references``: one image per input (any size), or None. Raises InputError for bad arrays.
+        """
+        images = [check_image(im, f"image {i}") for i, im in enumerate(images)]
+        if references is not None:
+            if len(references) != len(images):
+                raise InputError("references", f"{len(references)} reference images for {len(images)} images")
+            references = [check_image(im, f"reference {i}") for i, im in enumerate(references)]
+        if not images:
+            return []
+        import numpy as np
+
+        out = self._refine_batch(images, references)
+        return [np.ascontiguousarray(o, dtype=np.float32) for o in out]
+
+    def _refine_batch(self, images: list[np.ndarray], references: list[np.ndarray] | None) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release models (GPU memory). The refiner must not be used afterwards."""
+
+
+class IdentityRefiner(Refiner):
+    """``none``: no refinement; the Refined layer equals the render."""
+
+    name = "none"
+    licence = None
+
+    def _refine_batch(self, images, references):
+        return [im.copy() for im in images]
+
+
+# ---------------------------------------------------------------- image helpers
+
+
+def check_image(image, what: str) -> np.ndarray:
+    """An ``H x W x 3`` float32 copy clipped to 0..1; InputError names the image and the problem."""
+    import numpy as np
+
+    a = np.asarray(image)
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise InputError(what, f"expected an H x W x 3 RGB array, got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating):
+        raise InputError(what, f"expected float values in 0..1, got dtype {a.dtype}")
+    a = a.astype(np.float32)
+    if not np.all(np.isfinite(a)):
+        raise InputError(what, "contains NaN or infinite values")
+    return np.clip(a, 0.0, 1.0)
+
+
+def round_up(n: int, multiple: int = 8) -> int:
+    return int(math.ceil(n / multiple) * multiple)
+
+
+def model_size(height: int, width: int, mode: str = "pad", size: tuple[int, int] | None = None,
+               multiple: int = 8) -> tuple[int, int]:
+    """The (H, W) the model runs at for an input of ``height x width``.
+
+    ``pad``: the next multiples of ``multiple``; ``resize``: ``size`` (or the input size) rounded to
+    the nearest multiple (at least one multiple).
+    """
+    if mode == "pad":
+        return round_up(height, multiple), round_up(width, multiple)
+    if mode == "resize":
+        h, w = size if size is not None else (height, width)
+        return max(multiple, int(round(h / multiple)) * multiple), max(multiple, int(round(w / multiple)) * multiple)
+    raise StageError(f"unknown size mode {mode!r} (use 'pad' or 'resize')")
+
+
+def to_model_size(image: np.ndarray, shape: tuple[int, int], mode: str = "pad") -> np.ndarray:
+    """Pad (edge-replicate at the bottom/right) or resize ``image`` to ``shape`` (H, W)."""
+    import numpy as np
+
+    h, w = image.shape[:2]
+    H, W = shape
+    if (h, w) == (H, W):
+        return image
+    if mode == "pad" and H >= h and W >= w:
+        return np.pad(image, ((0, H - h), (0, W - w), (0, 0)), mode="edge")
+    return resize_image(image, (H, W))
+
+
+def from_model_size(image: np.ndarray, shape: tuple[int, int], mode: str = "pad") -> np.ndarray:
+    """Inverse of :func:`to_model_size`: crop the padding or resize back to ``shape`` (H, W)."""
+    h, w = shape
+    if image.shape[:2] == (h, w):
+        return image
+    if mode == "pad" and image.shape[0] >= h and image.shape[1] >= w:
+        return image[:h, :w]
+    return resize_image(image, (h, w))
+
+
+def resize_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Resize to (H, W): area averaging when shrinking, bicubic when enlarging; clipped to 0..1."""
+    import cv2
+    import numpy as np
+
+    H, W = shape
+    shrink = H * W < image.shape[0] * image.shape[1]
+    out = cv2.resize(np.ascontiguousarray(image, dtype=np.float32), (W, H),
+                     interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+    return np.clip(out.reshape(H, W, -1), 0.0, 1.0)
+
+
+def batches(indices: Iterable[int], size: int) -> list[list[int]]:
+    indices = list(indices)
+    size = max(1, int(size))
+    return [indices[i:i + size] for i in range(0, len(indices), size)]
