@@ -9,7 +9,7 @@ from __future__ import annotations
 import textwrap
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from ..pipeline.views import refine
 from ..pipeline.core.errors import PoIError, StageError
@@ -45,6 +45,15 @@ class PoIRefineSettings(bpy.types.PropertyGroup):
         description="The Difix weights are for non-commercial research use only",
         default=False)
     status: StringProperty(name="Status", default="")
+    # warp: colours from the nearest mapping photos through the Gaussian model's depth (docs/refine.md)
+    warp_k: IntProperty(name="Photos", min=1, max=16, default=4,
+                        description="How many nearest mapping photos each novel view is warped from")
+    warp_tolerance: FloatProperty(name="Depth Tolerance", min=0.001, max=1.0, default=0.05,
+                                  description="A photo sees the point when its depth agrees within this share")
+    warp_blend: EnumProperty(name="Blend", default="angle", items=[
+        ("angle", "By Angle", "Blend the photos that see the point, closer viewing angle weighs more"),
+        ("best", "Best Photo", "Take the photo with the closest viewing angle"),
+    ])
 
 
 def online_access() -> bool:
@@ -61,6 +70,10 @@ def refine_settings(context) -> dict:
     prefs = get_preferences(context)
     if s.backend == "none":
         return {"refiner": "none", "refiner_model": "", "refiner_options": {}}
+    if s.backend == "warp":
+        return {"refiner": "warp", "refiner_model": "",
+                "refiner_options": {"k": s.warp_k, "depth_tolerance": round(s.warp_tolerance, 6),
+                                    "blend": s.warp_blend}}
     if refine.refiner_backend(s.backend).licence and not s.licence_accepted:
         raise StageError(f"refiner {s.backend!r}: accept the weights' licence in the PoI > Refine panel first")
     model = s.model_folder if s.model == "CUSTOM" else s.model
@@ -120,6 +133,13 @@ class POI_PT_refine(bpy.types.Panel):
         s = context.scene.poi_refine
         layout.prop(s, "backend")
         if s.backend == "none":
+            return
+        if s.backend == "warp":
+            _wrapped(layout, "Mapping photos warped through the Gaussian model's depth; runs on the CPU, "
+                             "no weights to download.", icon="INFO")
+            layout.prop(s, "warp_k")
+            layout.prop(s, "warp_tolerance")
+            layout.prop(s, "warp_blend")
             return
         backend = refine.refiner_backend(s.backend)
         if backend.licence:

@@ -73,9 +73,12 @@ class POI_OT_train_start(bpy.types.Operator):
     def _run_pipeline(self, context):
         from ..pipeline.blender import pipeline_job as blender_pipeline
 
+        from .ops_refine import refine_settings
+
         settings = context.scene.poi_train
         block = None if self.wait == "AUTO" else self.wait == "WAIT"
         workspace = bpy.path.abspath(settings.workspace_dir)
+        render = refine_settings(context)  # the Refine panel's choice reaches the render stage (checked first)
         prefs = get_preferences(context)
         scr = {"mode": settings.mode, "iterations": settings.iterations, "seed": settings.seed}
         if prefs is not None and prefs.device != "auto":
@@ -87,6 +90,7 @@ class POI_OT_train_start(bpy.types.Operator):
             return {"CANCELLED"}
         cfg = blender_pipeline.pipeline_config(context.scene, {
             "scr": scr, "gaussians": {"iterations": settings.gaussian_iterations},
+            "render": render,
             "job": {"python": job_python_preference(context)}})
         stages = blender_pipeline.RUN_STAGES if settings.mode != "base" else ("train", "evaluate")
         status = blender_pipeline.start_pipeline_job(context.scene, settings, workspace, cfg, stages=stages,

@@ -292,3 +292,10 @@ def test_evaluate_is_refused_after_a_killed_training_and_works_after_the_resume(
     proc = _cli("evaluate", "-w", str(ws))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert json.loads((ws / "eval" / "summary.json").read_text())["frames"] == 2
+
+
+def test_training_in_mode_base_does_not_need_the_rendered_views():
+    from pipeline.stages import train
+
+    assert train.STAGE.dependencies({"scr": {"mode": "base"}}) == ("capture",)
+    assert train.STAGE.dependencies({"scr": {"mode": "poi"}}) == ("capture", "render")

@@ -56,7 +56,14 @@ LAYERS: dict[str, tuple[tuple[str, ...], type]] = {
     "POI": (("V",), np.float16),
     "ReprojError": (("V",), np.float32),
     "SceneCoord": (("X", "Y", "Z"), np.float32),
+    # written by the warp refiner (docs/refine.md): the blending weight of the accepted mapping
+    # photos (0 where the Gaussian render was kept) and the dominant photo's index among the mapping
+    # views (-1: kept; names in the header attribute poiWarpReferences)
+    "WarpWeight": (("V",), np.float32),
+    "WarpSource": (("V",), np.float32),
 }
+# layers a refiner may add beside Refined (single channel, full resolution)
+REFINER_LAYERS = ("WarpWeight", "WarpSource")
 ALL_LAYERS = frozenset(LAYERS)
 
 CONVENTION = (
@@ -293,7 +300,8 @@ def _select(path, layers, found: dict) -> dict:
 
 def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None, reproj_error=None,
                    scene_coords=None, camera: PinholeCamera, R, t, stage: str = "render",
-                   layers=None, cell: int = CELL_SIZE, attributes: dict | None = None) -> Path:
+                   layers=None, cell: int = CELL_SIZE, attributes: dict | None = None,
+                   refiner_layers: dict | None = None) -> Path:
     """Write one novel view as a layered EXR (atomically); returns the path.
 
     ``rgb`` (H, W, 3) linear colour (or (H, W, 4) with alpha); ``alpha``, ``depth`` (camera z, metres), ``poi`` (1 kept,
@@ -303,6 +311,7 @@ def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None,
     ``layers``: the set of layer names to write (default: every layer given); see ``LAYERS``.
     ``stage`` is recorded as the writer of each layer in ``poiLayerStages``. ``attributes``: extra
     string header attributes (the render stage records what made the view in ``poiRenderKey``).
+    ``refiner_layers``: single-channel (H, W) layers a refiner adds (``REFINER_LAYERS``).
     """
     path = Path(path)
     W, H = int(camera.width), int(camera.height)
@@ -325,6 +334,13 @@ def write_view_exr(path, *, rgb, alpha=None, depth=None, refined=None, poi=None,
         found["Depth"] = depth
     found.update(_optional_layers(path, H, W, cell, refined=refined, poi=poi,
                                   reproj_error=reproj_error, scene_coords=scene_coords))
+    for name, arr in (refiner_layers or {}).items():
+        if name not in REFINER_LAYERS:
+            raise InputError(path, f"unknown refiner layer {name!r}; known: {', '.join(REFINER_LAYERS)}")
+        arr = np.asarray(arr)
+        if arr.shape != (H, W):
+            raise InputError(path, f"{name} must have shape ({H}, {W}), got {arr.shape}")
+        found[name] = arr
     found = _select(path, layers, found)
     try:
         check_rotation(R, tol=1e-3)  # 7-Scenes poses deviate by up to 3e-4
@@ -526,6 +542,11 @@ def inspect_exr(path) -> str:
         lines.append(f"  {layer}{f' [{stage}]' if stage else ''}: " + "; ".join(parts))
     if view.poi_fraction is not None:
         lines.append(f"  PoI fraction: {view.poi_fraction:.4f} ({view.poi_fraction * 100:.1f} % of pixels kept)")
+    if "WarpWeight" in view.layers:
+        warped = float((np.nan_to_num(np.asarray(view.layers["WarpWeight"], np.float32)) > 0).mean())
+        lines.append(f"  warped from mapping photos: {warped * 100:.1f} % of pixels (the rest keep the render)")
+    if "poiWarpReferences" in view.header:
+        lines.append(f"  warp references (WarpSource index: name): {view.header['poiWarpReferences']}")
     return "\n".join(lines)
 
 

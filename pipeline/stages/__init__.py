@@ -38,7 +38,7 @@ def get_stage(name: str) -> Stage:
 def require_current(ctx: StageContext, stage: Stage, registry: dict | None = None) -> None:
     """Refuse to run ``stage`` while a stage it depends on is not current (``registry``: name ->
     Stage, default the pipeline's stages)."""
-    for d in stage.depends:
+    for d in stage.dependencies(ctx.config):
         reason = why_not_current(ctx, registry[d] if registry is not None else get_stage(d))
         if reason is not None:
             raise StageError(f"[{stage.name}] needs the '{d}' stage, which is not current: {reason}; "
@@ -69,7 +69,7 @@ def run_stage(ctx: StageContext, stage: Stage, *, force: bool = False, registry:
     content = summary.pop("content", None)
     ws.update_stage(stage.name, status="done", fingerprint=fp, finished=time.time(), seconds=round(seconds, 3),
                     peak_rss_mb=peak_rss_mb(), outputs=outputs, summary=summary, python=sys.version.split()[0],
-                    settings=fingerprint(stage_settings(stage, ctx.config)), upstream=upstream_keys(ws, stage),
+                    settings=fingerprint(stage_settings(stage, ctx.config)), upstream=upstream_keys(ctx, stage),
                     inputs=stage_inputs(ctx, stage), content=content,
                     output_signatures=None if content is not None else output_signatures(ws, outputs),
                     output_key=output_key(fp, ws, outputs, content))

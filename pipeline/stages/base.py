@@ -76,6 +76,12 @@ class Stage:
     job: Callable[[StageContext], dict] | None = None
     inputs: Callable[[StageContext], list] | None = None
     check: Callable[[StageContext, dict], str | None] | None = None  # extra output check: a reason or None
+    # the stages it reads for a given config, when that depends on the config (train in mode
+    # 'base' reads no novel view, so not 'render'); default: ``depends``
+    depends_for: Callable[[dict], tuple] | None = None
+
+    def dependencies(self, config: dict) -> tuple:
+        return tuple(self.depends_for(config)) if self.depends_for is not None else tuple(self.depends)
 
 
 @dataclass
@@ -117,8 +123,8 @@ def stage_settings(stage: Stage, config: dict) -> dict:
     return {s: config.get(s) for s in stage.sections}
 
 
-def upstream_keys(ws: Workspace, stage: Stage) -> dict:
-    return {d: ws.stage_entry(d).get("output_key") for d in stage.depends}
+def upstream_keys(ctx: StageContext, stage: Stage) -> dict:
+    return {d: ctx.ws.stage_entry(d).get("output_key") for d in stage.dependencies(ctx.config)}
 
 
 def stage_inputs(ctx: StageContext, stage: Stage) -> dict:
@@ -126,7 +132,7 @@ def stage_inputs(ctx: StageContext, stage: Stage) -> dict:
 
 
 def stage_fingerprint(ctx: StageContext, stage: Stage) -> str:
-    return fingerprint(stage.name, stage_settings(stage, ctx.config), upstream_keys(ctx.ws, stage), stage_inputs(ctx, stage))
+    return fingerprint(stage.name, stage_settings(stage, ctx.config), upstream_keys(ctx, stage), stage_inputs(ctx, stage))
 
 
 def output_signatures(ws: Workspace, outputs) -> dict:
@@ -166,7 +172,7 @@ def why_not_current(ctx: StageContext, stage: Stage) -> str | None:
         return "it was recorded by an older version of the pipeline"
     if entry["settings"] != fingerprint(stage_settings(stage, ctx.config)):
         return f"its settings changed ({', '.join(stage.sections)})"
-    upstream = upstream_keys(ws, stage)
+    upstream = upstream_keys(ctx, stage)
     for d, key in (entry.get("upstream") or {}).items():
         if upstream.get(d) != key:
             return f"the '{d}' stage it reads from has new results"

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..core.capture import View
 from ..core.color import srgb_to_linear
-from ..core.errors import InputError
+from ..core.errors import InputError, StageError
 from ..runner.workspace import fingerprint
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
 
@@ -53,12 +53,103 @@ def _refiner(cfg: dict):
     return get_refiner(name, **opts)
 
 
+def refine_view(refiner, request):
+    """``refiner.refine_view(request)``; a user backend written to the older image-only interface
+    (an object with ``refine(images, references)``) is refined through that."""
+    from ..views.refiner_base import RefineResult
+
+    if hasattr(refiner, "refine_view"):
+        result = refiner.refine_view(request)
+    elif hasattr(refiner, "refine"):
+        refs = [request.references[0].image] if getattr(refiner, "uses_references", False) and request.references else None
+        result = RefineResult(refiner.refine([request.image], refs)[0])
+    else:
+        raise StageError(f"refiner {type(refiner).__name__} has neither refine_view(request) nor "
+                         "refine(images, references): see docs/refine.md")
+    image = np.asarray(result.image, np.float32)
+    if image.shape != request.image.shape:
+        raise StageError(f"refiner {getattr(refiner, 'name', type(refiner).__name__)!r} returned a "
+                         f"{image.shape} image for the {request.image.shape} render of {request.name}")
+    return result
+
+
+class ReferenceDepths:
+    """Depth maps of the mapping views for refiners that need geometry: the capture's registered
+    depth where it has one (the demo room's exact depth), else the Gaussian model's median depth
+    rendered once at the view's pose and kept in ``novel/refdepth/<view>.npz`` with the model's key."""
+
+    def __init__(self, ws, capture, model, model_key, backend: str):
+        self.folder = ws.novel_dir / "refdepth"
+        self.capture, self.model, self.model_key, self.backend = capture, model, str(model_key), backend
+        self._memo: dict[str, np.ndarray] = {}
+        self.rendered = 0
+
+    def get(self, view) -> np.ndarray:
+        if view.name in self._memo:
+            return self._memo[view.name]
+        from ..core.depth import depth_path
+
+        registered = depth_path(self.capture.image_dir, view.name)
+        if registered.is_file():
+            depth = np.load(registered).astype(np.float32)
+        else:
+            depth = self._cached(view)
+        self._memo[view.name] = depth
+        return depth
+
+    def _cached(self, view) -> np.ndarray:
+        import torch
+
+        from ..core.atomic import atomic_path
+        from ..gaussians.render import render
+
+        path = self.folder / f"{view.name}.npz"
+        if path.is_file():
+            try:
+                with np.load(path) as f:
+                    if str(f["model_key"]) == self.model_key:
+                        return f["depth"].astype(np.float32)
+            except (OSError, ValueError, KeyError):
+                pass  # unreadable or another model's: render again
+        with torch.no_grad():
+            r = render(self.model, view.camera, view.R, view.t, backend=self.backend, return_median_depth=True)
+        depth = r["median_depth"].cpu().numpy().astype(np.float32)
+        with atomic_path(path, suffix=".npz") as tmp:
+            np.savez(tmp, depth=depth, model_key=np.array(self.model_key))
+        self.rendered += 1
+        return depth
+
+
+def references_for(refiner, view, mapping, capture, depths: ReferenceDepths | None):
+    """The reference views the refiner asked for (``reference_count`` nearest mapping views):
+    photos at their own size with depth for geometry refiners, else resized to the novel view."""
+    from ..gaussians.train import load_image
+    from ..views.refine import k_nearest_reference_views
+    from ..views.refiner_base import ReferenceView
+
+    if not getattr(refiner, "uses_references", False):
+        return []
+    if not mapping:
+        raise StageError(f"[render] the refiner {getattr(refiner, 'name', '')!r} takes its references from the "
+                         "mapping views, and the capture has none")
+    geometry = bool(getattr(refiner, "needs_geometry", False))
+    refs = []
+    for i in k_nearest_reference_views(view, mapping, int(getattr(refiner, "reference_count", 1) or 1)):
+        mv = mapping[i]
+        size = None if geometry else (view.camera.width, view.camera.height)
+        image = load_image(capture.image_path(mv), size, camera=mv.camera, camera_id=mv.camera_id)
+        refs.append(ReferenceView(mv.name, i, image, mv.camera, mv.R, mv.t,
+                                  depths.get(mv) if geometry and depths is not None else None))
+    return refs
+
+
 def job(ctx: StageContext) -> dict:
     import torch
 
     from ..gaussians.model import read_ply
     from ..gaussians.render import render
     from ..io.exr import write_view_exr
+    from ..views.refiner_base import RefineRequest
 
     ws, cfg, reporter = ctx.ws, ctx.config, ctx.reporter
     torch.set_num_threads(2)
@@ -74,33 +165,42 @@ def job(ctx: StageContext) -> dict:
     reporter.log(f"{len(todo)} of {len(views)} views to render ({len(views) - len(todo)} current)")
     model = read_ply(ws.gaussians_ply) if todo else None
     refiner = _refiner(cfg) if todo else None
+    geometry = bool(getattr(refiner, "needs_geometry", False))
     mapping = capture.views_of_kind("mapping")
+    backend = cfg["render"]["backend"]
+    depths = ReferenceDepths(ws, capture, model, model_key, backend) if geometry else None
+    warped = []
     for i, v in enumerate(todo):
         if reporter.should_stop():
             return {"status": "cancelled"}
         with torch.no_grad():
-            r = render(model, v.camera, v.R, v.t, backend=cfg["render"]["backend"])
+            r = render(model, v.camera, v.R, v.t, backend=backend, return_median_depth=geometry)
         rgb = r["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32)
         alpha = r["alpha"].cpu().numpy().astype(np.float32)
         depth = r["depth"].cpu().numpy().astype(np.float32)
-        refined = None
+        refined, extra, attributes = None, {}, {RENDER_KEY_ATTR: keys[v.name]}
         if refiner is not None:
-            from ..gaussians.train import load_image
-            from ..views.refine import nearest_reference_view
-
-            ref = None
-            if refiner.uses_references and mapping:
-                mv = mapping[nearest_reference_view(v, mapping)]
-                ref = [load_image(capture.image_path(mv), (v.camera.width, v.camera.height), camera=mv.camera,
-                                  camera_id=mv.camera_id)]
-            refined = srgb_to_linear(refiner.refine([rgb], ref)[0])
+            request = RefineRequest(image=rgb, camera=v.camera, R=v.R, t=v.t, alpha=alpha, depth=depth,
+                                    median_depth=r["median_depth"].cpu().numpy().astype(np.float32) if geometry else None,
+                                    references=references_for(refiner, v, mapping, capture, depths), name=v.name)
+            result = refine_view(refiner, request)
+            refined = srgb_to_linear(result.image)
+            extra = dict(result.layers or {})
+            attributes.update({str(k): str(val) for k, val in (result.attributes or {}).items()})
+            if "WarpWeight" in extra:
+                warped.append(float((np.asarray(extra["WarpWeight"]) > 0).mean()))
         write_view_exr(ws.exr_dir / f"{v.name}.exr", rgb=srgb_to_linear(rgb), alpha=alpha, depth=depth,
-                       refined=refined, camera=v.camera, R=v.R, t=v.t, stage="render",
-                       attributes={RENDER_KEY_ATTR: keys[v.name]})
+                       refined=refined, camera=v.camera, R=v.R, t=v.t, stage="render", attributes=attributes,
+                       refiner_layers=extra)
         reporter.progress(i + 1, len(todo), coverage=float(alpha.mean()))
     reporter.progress(len(todo), max(1, len(todo)))
-    return {"views": len(views), "rendered": len(todo), "kept": len(views) - len(todo), "removed": len(removed),
-            "refiner": cfg["render"]["refiner"], "keys": keys}
+    out = {"views": len(views), "rendered": len(todo), "kept": len(views) - len(todo), "removed": len(removed),
+           "refiner": cfg["render"]["refiner"], "keys": keys}
+    if depths is not None:
+        out["reference_depths_rendered"] = depths.rendered
+    if warped:
+        out["warped_fraction"] = round(float(np.mean(warped)), 4)
+    return out
 
 
 def check(ctx: StageContext, entry: dict) -> str | None:

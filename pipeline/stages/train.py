@@ -118,5 +118,10 @@ def run(ctx: StageContext) -> dict:
     return {"outputs": ["scr/head.pt"], **r}
 
 
-STAGE = Stage("train", run, sections=("scr",), depends=("capture", "render"),
+def dependencies(config: dict) -> tuple:
+    """Mode 'base' trains on the mapping views alone: it does not read the rendered novel views."""
+    return ("capture",) if (config.get("scr") or {}).get("mode") == "base" else ("capture", "render")
+
+
+STAGE = Stage("train", run, sections=("scr",), depends=("capture", "render"), depends_for=dependencies,
               description="train scene coordinate regression with the PoI filter", job=job)

@@ -4,6 +4,8 @@ A *refiner* turns rendered novel views into cleaner images (the EXR's ``Refined`
 SCR trains on when refinement is on). Backends live in a registry by name:
 
 * ``none``  -- identity (default): returns copies of the inputs.
+* ``warp``  -- image-based: colours from the nearest mapping photos, warped through the Gaussian
+  model's depth where the photos see the point (:mod:`.warp`; numpy + OpenCV, no weights).
 * ``difix`` -- Difix3D+ (SD-Turbo fine-tune, one step at timestep 199, prompt "remove degradation",
   guidance 0), optionally with a reference view (the nearest mapping camera); see
   :mod:`.difix`. Needs torch, diffusers and transformers, imported only when used.
@@ -101,7 +103,22 @@ def _difix_factory(**options) -> Refiner:
     return DifixRefiner(**options)
 
 
+def _warp_factory(**options) -> Refiner:
+    from .warp import WarpRefiner
+
+    return WarpRefiner(**options)
+
+
 register_refiner(RefinerBackend("none", lambda **_: IdentityRefiner(), "None", "No refinement (Refined = render)"))
+register_refiner(RefinerBackend(
+    "warp",
+    _warp_factory,
+    "Warp (mapping photos)",
+    "Colours from the nearest mapping photos warped through the Gaussian model's depth, where the "
+    "photos see the point; the render elsewhere. CPU, no weights",
+    requires=("numpy", "cv2"),
+    install_hint="numpy and opencv-python-headless are in requirements.txt.",
+))
 register_refiner(RefinerBackend(
     "difix",
     _difix_factory,
@@ -197,21 +214,26 @@ def nearest_reference_views(target_views: Sequence, mapping_views: Sequence, ang
     """Vectorised :func:`nearest_reference_view` for several targets."""
     import numpy as np
 
+    return np.array([k_nearest_reference_views(v, mapping_views, 1, angle_weight)[0] for v in target_views],
+                    dtype=np.int64)
+
+
+def k_nearest_reference_views(target_view, mapping_views: Sequence, k: int, angle_weight: float = 1.0) -> list[int]:
+    """Indices of the ``k`` mapping views nearest to ``target_view`` (score of
+    :func:`nearest_reference_view`), nearest first."""
+    import numpy as np
+
     if len(mapping_views) == 0:
         raise InputError("mapping views", "no mapping views to choose a reference from")
     R_m = np.stack([np.asarray(v.R, dtype=np.float64).reshape(3, 3) for v in mapping_views])
     t_m = np.stack([np.asarray(v.t, dtype=np.float64).reshape(3) for v in mapping_views])
     c_m = -np.einsum("nji,nj->ni", R_m, t_m)  # -R^T t
-    out = np.empty(len(target_views), dtype=np.int64)
-    for k, v in enumerate(target_views):
-        R = np.asarray(v.R, dtype=np.float64).reshape(3, 3)
-        c = -R.T @ np.asarray(v.t, dtype=np.float64).reshape(3)
-        dist = np.linalg.norm(c_m - c, axis=1)
-        # trace(R R_m^T) for all mapping views at once
-        cos = (np.einsum("ij,nij->n", R, R_m) - 1.0) / 2.0
-        angle = np.arccos(np.clip(cos, -1.0, 1.0))
-        out[k] = int(np.argmin(dist + angle_weight * angle))
-    return out
+    R = np.asarray(target_view.R, dtype=np.float64).reshape(3, 3)
+    c = -R.T @ np.asarray(target_view.t, dtype=np.float64).reshape(3)
+    dist = np.linalg.norm(c_m - c, axis=1)
+    cos = (np.einsum("ij,nij->n", R, R_m) - 1.0) / 2.0  # trace(R R_m^T) for all mapping views at once
+    score = dist + angle_weight * np.arccos(np.clip(cos, -1.0, 1.0))
+    return [int(i) for i in np.argsort(score, kind="stable")[:max(1, int(k))]]
 
 
 # ---------------------------------------------------------------- command line (job Python checks)

@@ -3,6 +3,7 @@ imported where used, so the UI can import the registry in :mod:`pipeline.views.r
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Iterable, Sequence
 
 from ..core.errors import InputError, StageError
@@ -22,16 +23,73 @@ DIFIX_LICENCE = (
 # ---------------------------------------------------------------- interface
 
 
+@dataclass
+class ReferenceView:
+    """A mapping view offered to a refiner: its photo (sRGB float32 0..1, its own size), camera,
+    COLMAP world-to-camera pose, and a depth map (camera z, metres, any size: backends resample it
+    to the photo, nearest; NaN or <= 0: no depth) when the backend asked for geometry."""
+
+    name: str
+    index: int  # the view's index among the capture's mapping views
+    image: np.ndarray
+    camera: object  # pipeline.core.camera.PinholeCamera
+    R: np.ndarray
+    t: np.ndarray
+    depth: np.ndarray | None = None
+
+
+@dataclass
+class RefineRequest:
+    """Everything the render stage knows about one novel view: the Gaussian render (sRGB float32
+    0..1), its alpha, expected and median depth (camera z; 0 where nothing was hit), the view's
+    camera and pose, and the reference views the backend asked for (``reference_count``)."""
+
+    image: np.ndarray
+    camera: object
+    R: np.ndarray
+    t: np.ndarray
+    alpha: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    median_depth: np.ndarray | None = None
+    references: list = field(default_factory=list)
+    name: str = ""
+
+
+@dataclass
+class RefineResult:
+    """The refined image (same size as the render) and extra single-channel EXR layers by name
+    (``WarpWeight``, ``WarpSource``: see :mod:`pipeline.io.exr`) plus header attributes."""
+
+    image: np.ndarray
+    layers: dict = field(default_factory=dict)
+    attributes: dict = field(default_factory=dict)
+
+
 class Refiner:
     """Base class of refinement backends.
 
-    Subclasses implement :meth:`_refine_batch` on images already validated and clipped to 0..1.
+    Image-only backends (Difix, most user backends) implement :meth:`_refine_batch` on images already
+    validated and clipped to 0..1; :meth:`refine_view` then refines the render alone (with the nearest
+    reference's photo when ``uses_references``). Backends that need the view's geometry (the warp
+    refiner) set ``needs_geometry`` (the render stage then renders median depth and gives each
+    reference its depth), ask for ``reference_count`` references, and override :meth:`refine_view`.
     """
 
     name: str = ""
     licence: str | None = None
     #: whether the backend makes use of reference views
     uses_references: bool = False
+    #: how many nearest mapping views the render stage passes (when ``uses_references``)
+    reference_count: int = 1
+    #: whether references come with depth maps and the request with median depth
+    needs_geometry: bool = False
+
+    def refine_view(self, request: RefineRequest) -> RefineResult:
+        """Refine one novel view; the default refines its image with :meth:`refine`."""
+        refs = None
+        if self.uses_references and request.references:
+            refs = [request.references[0].image]
+        return RefineResult(self.refine([request.image], refs)[0])
 
     def refine(self, images: Sequence[np.ndarray], references: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
         """Refined copies of ``images`` (``H x W x 3`` float32 in 0..1, same sizes as the inputs).
