@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -94,3 +95,18 @@ def test_query_block_holds_out_runs_of_consecutive_frames(tmp_path, redkitchen):
     assert names == sorted(names)
     with pytest.raises(InputError, match="query_block"):
         _capture(tmp_path / "b", redkitchen, query_every=8, query_block=0)
+
+
+def test_a_relative_scene_path_gives_absolute_image_paths(tmp_path, redkitchen, monkeypatch):
+    """scene.path relative to the working directory (as in benchmarks/*.toml): the photos are found
+    from the workspace whatever the directory later stages run in (the path was joined twice)."""
+    import os
+
+    from pipeline.stages.base import load_capture
+
+    monkeypatch.chdir(redkitchen.parent)
+    ws, _ = _capture(tmp_path, redkitchen, path=os.path.relpath(redkitchen), max_frames=16)
+    monkeypatch.chdir(tmp_path)
+    capture = load_capture(ws)
+    for v in capture.views:
+        assert Path(v.image_path).is_absolute() and capture.image_path(v).is_file()

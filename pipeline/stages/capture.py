@@ -85,7 +85,7 @@ def _from_colmap(ctx: StageContext) -> Capture:
                 v.kind = "query"
     for v in capture.views:  # absolute image paths: the workspace does not copy the photos
         p = capture.image_path(v)
-        v.image_path = str(p) if p is not None else None
+        v.image_path = os.path.abspath(p) if p is not None else None
     return capture
 
 
@@ -104,7 +104,7 @@ def _from_7scenes(ctx: StageContext) -> Capture:
     for i, v in enumerate(views):
         v.kind = "query" if every > 1 and (i // block) % every == every // 2 else "mapping"
         p = capture.image_path(v)
-        v.image_path = str(p) if p is not None else None
+        v.image_path = os.path.abspath(p) if p is not None else None
     keep = int(scene.get("max_mapping", 0) or 0)
     mapping_views = [v for v in views if v.kind == "mapping"]
     if 0 < keep < len(mapping_views):  # the sparse setting: a few mapping frames, evenly spread
