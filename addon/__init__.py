@@ -10,29 +10,36 @@ import importlib
 
 import bpy
 
-# Order matters: preferences and shared properties first, panels last.
+# Order matters: preferences and shared properties first. The panels' order in the sidebar is
+# their ``bl_order`` (the order of the work: Capture, Gaussians, Novel Views, Refine, Train, Results).
 _MODULE_NAMES = (
     "preferences",
     "ops_colmap",
     "ops_gaussians",
     "ops_novel_views",
-    "ops_exr",
-    "ops_train",
     "ops_refine",
-    "ops_pipeline",
+    "ops_train",
+    "ops_exr",
+    "ops_workspace",
 )
 
 _registered: list = []
+# Python packages a stage's UI needs that Blender's Python lacks: {package: [ui modules]}. The
+# add-on preferences show them; that UI is left out instead of failing the whole add-on.
+missing_dependencies: dict = {}
 
 
 def _modules():
+    missing_dependencies.clear()
     for name in _MODULE_NAMES:
         try:
             yield importlib.import_module(f".{name}", __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__package__}.{name}":
-                continue  # that stage's UI is not part of this build
-            raise
+        except ImportError as exc:
+            missing = (getattr(exc, "name", None) or "").split(".")[0]
+            if not missing or missing == __package__.split(".")[0] or missing in ("bl_ext",):
+                raise  # our own code is broken: show it
+            missing_dependencies.setdefault(missing, []).append(name)
+            print(f"PoI: the {name} UI needs the Python package {missing!r}, which Blender's Python lacks")
 
 
 def register():

@@ -36,6 +36,43 @@ class PoIPreferences(bpy.types.AddonPreferences):
         layout.prop(self, "python_executable")
         layout.prop(self, "device")
         layout.prop(self, "allow_downloads")
+        problems = dependency_problems()
+        box = layout.box()
+        if not problems:
+            box.label(text="Blender-side packages: all present (numpy, pycolmap)", icon="CHECKMARK")
+        for line in problems:
+            box.label(text=line, icon="ERROR")
+        box.label(text="Training, rendering and EXR files run in the Job Python "
+                       "(the .venv that scripts/setup_env.sh makes)", icon="INFO")
+
+
+# Packages the add-on imports inside Blender's process: numpy comes with Blender 4.2+, pycolmap as
+# a wheel bundled in the platform's extension zip (scripts/build_extension.py).
+BLENDER_SIDE_PACKAGES = {
+    "numpy": "bundled with Blender 4.2+; for Blender 3.4 install python3-numpy",
+    "pycolmap": "bundled in the extension zip built for this platform (scripts/build_extension.py)",
+}
+
+
+def dependency_problems() -> list:
+    """One line per Blender-side package that is missing (checked without importing it)."""
+    import importlib.util
+
+    from . import missing_dependencies
+
+    lines = []
+    for name, where in BLENDER_SIDE_PACKAGES.items():
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            lines.append(f"Missing Python package {name!r} ({where})")
+    for name, modules in missing_dependencies.items():
+        if name not in BLENDER_SIDE_PACKAGES:
+            lines.append(f"Missing Python package {name!r}")
+        lines.append(f"  Not loaded for lack of {name!r}: {', '.join(modules)}")
+    return lines
 
 
 def get_preferences(context=None):

@@ -260,6 +260,7 @@ bpy.context.preferences.addons[name].preferences.python_executable = sys.executa
 bpy.ops.wm.open_mainfile(filepath=blend)
 s = bpy.context.scene.poi_train
 s.workspace_dir, s.mode, s.iterations, s.gaussian_iterations = ws2, "poi", 200, 50
+bpy.context.scene.poi_refine.backend = "warp"  # the Refine panel's choice must reach the run
 r = bpy.ops.poi.train_start(wait="WAIT")
 novel = [o for o in bpy.context.scene.objects if o.type == "CAMERA" and o.get("poi_exr_path", "").startswith(ws2)]
 print("RESULT " + json.dumps({"op": sorted(r), "state": s.state, "loaded": bool(s.results_loaded), "error": s.error,
@@ -292,6 +293,13 @@ def test_addon_train_button_runs_the_same_stages_and_loads_the_masks_back(demo, 
     assert m["gaussians"]["summary"]["imported"].endswith("model.ply")
     assert all(m[n]["status"] == "done" for n in ("render", "train", "evaluate"))
     assert json.loads((ws2 / "eval" / "summary.json").read_text())["frames"] == SMALL["query"]
+    # the warp refiner chosen in the Refine panel made the Refined layer SCR trained on
+    assert m["render"]["summary"]["refiner"] == "warp" and m["render"]["summary"]["warped_fraction"] > 0.5
+    from pipeline.io.exr import read_view_exr
+
+    view = read_view_exr(sorted((ws2 / "novel" / "exr").glob("*.exr"))[0])
+    assert {"Refined", "WarpWeight", "WarpSource"} <= set(view.layers)
+    assert json.loads(view.header["poiWarpReferences"])
 
 
 @pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary on the PATH (CI installs Debian's)")

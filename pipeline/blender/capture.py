@@ -34,6 +34,7 @@ from ..core.capture import Capture, View
 from ..core.errors import InputError
 
 SCENE_ALIGNMENT_PROP = "poi_world_from_colmap"
+SCENE_IMAGE_DIR_PROP = "poi_image_dir"  # the same key as pipeline_job.IMAGE_DIR_PROP
 ROLE_PROP = "poi_role"
 UP_AXIS_CHOICES = ("NONE", "CAMERAS", "GRAVITY")
 
@@ -108,6 +109,9 @@ def import_colmap_model(
         _remove(created)
         raise
     scene[SCENE_ALIGNMENT_PROP] = A.ravel().tolist()
+    if capture.image_dir and Path(capture.image_dir).is_dir():
+        # the photo folder the import found: Train (pipeline_job.export_scene_to_workspace) reads it
+        scene[SCENE_IMAGE_DIR_PROP] = str(Path(capture.image_dir).resolve())
     if set_active_camera and result.cameras:
         scene.camera = result.cameras[0]
         apply_camera_resolution(scene, result.cameras[0])

@@ -32,7 +32,7 @@ if TYPE_CHECKING:  # numpy is imported where it is used: the UI imports this mod
     import numpy as np
 
 from .refiner_base import (DIFIX_LICENCE, IdentityRefiner, Refiner, batches, check_image,  # noqa: F401 (re-exported)
-                           from_model_size, model_size, resize_image, round_up, to_model_size)
+                           from_model_size, model_size, pose_scores, resize_image, round_up, to_model_size)
 
 # ---------------------------------------------------------------- registry
 
@@ -223,16 +223,7 @@ def k_nearest_reference_views(target_view, mapping_views: Sequence, k: int, angl
     :func:`nearest_reference_view`), nearest first."""
     import numpy as np
 
-    if len(mapping_views) == 0:
-        raise InputError("mapping views", "no mapping views to choose a reference from")
-    R_m = np.stack([np.asarray(v.R, dtype=np.float64).reshape(3, 3) for v in mapping_views])
-    t_m = np.stack([np.asarray(v.t, dtype=np.float64).reshape(3) for v in mapping_views])
-    c_m = -np.einsum("nji,nj->ni", R_m, t_m)  # -R^T t
-    R = np.asarray(target_view.R, dtype=np.float64).reshape(3, 3)
-    c = -R.T @ np.asarray(target_view.t, dtype=np.float64).reshape(3)
-    dist = np.linalg.norm(c_m - c, axis=1)
-    cos = (np.einsum("ij,nij->n", R, R_m) - 1.0) / 2.0  # trace(R R_m^T) for all mapping views at once
-    score = dist + angle_weight * np.arccos(np.clip(cos, -1.0, 1.0))
+    score = pose_scores(target_view, mapping_views, angle_weight)
     return [int(i) for i in np.argsort(score, kind="stable")[:max(1, int(k))]]
 
 

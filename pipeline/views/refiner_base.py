@@ -201,3 +201,24 @@ def batches(indices: Iterable[int], size: int) -> list[list[int]]:
     indices = list(indices)
     size = max(1, int(size))
     return [indices[i:i + size] for i in range(0, len(indices), size)]
+
+
+# ---------------------------------------------------------------- reference views
+
+
+def pose_scores(view, mapping_views: Sequence, angle_weight: float = 1.0) -> np.ndarray:
+    """``|c_view - c_mapping| + angle_weight * angle(R_view R_mapping^T)`` (angle in radians) for
+    every mapping view: the score of :func:`pipeline.views.refine.nearest_reference_views`.
+    Views are anything with COLMAP world-to-camera ``R`` (3x3) and ``t`` (3,)."""
+    import numpy as np
+
+    if len(mapping_views) == 0:
+        raise InputError("mapping views", "no mapping views to choose references from")
+    R_m = np.stack([np.asarray(v.R, dtype=np.float64).reshape(3, 3) for v in mapping_views])
+    t_m = np.stack([np.asarray(v.t, dtype=np.float64).reshape(3) for v in mapping_views])
+    c_m = -np.einsum("nji,nj->ni", R_m, t_m)  # -R^T t
+    R = np.asarray(view.R, dtype=np.float64).reshape(3, 3)
+    c = -R.T @ np.asarray(view.t, dtype=np.float64).reshape(3)
+    dist = np.linalg.norm(c_m - c, axis=1)
+    cos = (np.einsum("ij,nij->n", R, R_m) - 1.0) / 2.0  # trace(R R_m^T)
+    return dist + float(angle_weight) * np.arccos(np.clip(cos, -1.0, 1.0))

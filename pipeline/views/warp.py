@@ -34,7 +34,7 @@ import numpy as np
 
 from ..core.camera import PinholeCamera, resize_nearest
 from ..core.errors import ConfigError, InputError, StageError
-from .refiner_base import ReferenceView, RefineRequest, RefineResult, Refiner, check_image
+from .refiner_base import ReferenceView, RefineRequest, RefineResult, Refiner, check_image, pose_scores
 
 BLEND_MODES = ("angle", "best")
 DEPTH_KINDS = ("median", "mean")
@@ -96,22 +96,6 @@ class WarpSettings:
 
 
 # ---------------------------------------------------------------- reference selection
-
-
-def pose_scores(view, mapping_views: Sequence, angle_weight: float = 1.0) -> np.ndarray:
-    """``|c_view - c_mapping| + angle_weight * angle(R_view R_mapping^T)`` (angle in radians) for
-    every mapping view: the score of :func:`pipeline.views.refine.nearest_reference_views`.
-    Views are anything with COLMAP world-to-camera ``R`` (3x3) and ``t`` (3,)."""
-    if len(mapping_views) == 0:
-        raise InputError("mapping views", "no mapping views to choose references from")
-    R_m = np.stack([np.asarray(v.R, dtype=np.float64).reshape(3, 3) for v in mapping_views])
-    t_m = np.stack([np.asarray(v.t, dtype=np.float64).reshape(3) for v in mapping_views])
-    c_m = -np.einsum("nji,nj->ni", R_m, t_m)  # -R^T t
-    R = np.asarray(view.R, dtype=np.float64).reshape(3, 3)
-    c = -R.T @ np.asarray(view.t, dtype=np.float64).reshape(3)
-    dist = np.linalg.norm(c_m - c, axis=1)
-    cos = (np.einsum("ij,nij->n", R, R_m) - 1.0) / 2.0  # trace(R R_m^T)
-    return dist + float(angle_weight) * np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 def select_references(view, mapping_views: Sequence, k: int, angle_weight: float = 1.0) -> list[int]:
@@ -207,17 +191,23 @@ def warp_view(image, depth, camera: PinholeCamera, R, t, references: Sequence[Re
     if idx.size == 0 or not references:
         return refined, weight, source
 
-    # world points of the valid pixels
+    # World points of the valid pixels, structure of arrays in float32 (exact enough for scenes of
+    # tens of metres: 1e-7 relative; the geometry keeps float64 only in the 3x3 pose algebra).
+    # Everything below works on all valid pixels at once, with masks instead of compaction.
+    full = idx.size == H * W
     ys, xs = np.divmod(idx, W)
-    z = d.reshape(-1)[idx].astype(np.float64)
-    Xc = np.empty((idx.size, 3))
-    Xc[:, 0] = (xs + 0.5 - camera.cx) / camera.fx * z
-    Xc[:, 1] = (ys + 0.5 - camera.cy) / camera.fy * z
-    Xc[:, 2] = z
-    X = (Xc - t) @ R  # R^T (Xc - t), row vectors
-    centre = -R.T @ t
-    to_novel = centre - X
-    to_novel /= np.linalg.norm(to_novel, axis=1, keepdims=True)
+    z = d.reshape(-1)[idx] if not full else d.reshape(-1)
+    xc = (xs.astype(np.float32) + np.float32(0.5 - camera.cx)) * np.float32(1.0 / camera.fx) * z
+    yc = (ys.astype(np.float32) + np.float32(0.5 - camera.cy)) * np.float32(1.0 / camera.fy) * z
+    del xs, ys
+    # X = R^T (Xc - t)
+    Rt = R.T.astype(np.float32)
+    c0 = (-R.T @ t).astype(np.float32)  # novel camera centre
+    X = [Rt[i, 0] * xc + Rt[i, 1] * yc + Rt[i, 2] * z + c0[i] for i in range(3)]
+    del xc, yc
+    to_novel = [c0[i] - X[i] for i in range(3)]
+    inv = 1.0 / np.sqrt(to_novel[0] ** 2 + to_novel[1] ** 2 + to_novel[2] ** 2)
+    to_novel = [v * inv for v in to_novel]
 
     n = idx.size
     acc = np.zeros((n, 3), np.float32)
@@ -225,69 +215,84 @@ def warp_view(image, depth, camera: PinholeCamera, R, t, references: Sequence[Re
     best_w = np.zeros(n, np.float32)
     best_src = np.full(n, -1, np.int32)
     best_col = np.zeros((n, 3), np.float32) if settings.blend == "best" else None
-    map_x = np.full((H, W), -1.0, np.float32)
-    map_y = np.full((H, W), -1.0, np.float32)
-    tol = float(settings.depth_tolerance)
+    map_x = np.full(H * W, -1.0, np.float32)
+    map_y = np.full(H * W, -1.0, np.float32)
+    tol = np.float32(settings.depth_tolerance)
+    zmin = np.float32(min_depth)
     import cv2
 
     for ref in references:
         photo, cam_k, depth_k = _reference_arrays(ref)
         R_k, t_k = _pose(ref.R, ref.t, f"reference {ref.name or ref.index} pose")
         hk, wk = photo.shape[:2]
-        Xk = X @ R_k.T + t_k
-        zk = Xk[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uk = cam_k.fx * Xk[:, 0] / zk + cam_k.cx
-            vk = cam_k.fy * Xk[:, 1] / zk + cam_k.cy
-            ok = (zk > min_depth) & (uk >= 0) & (uk < wk) & (vk >= 0) & (vk < hk)
-        sel = np.flatnonzero(ok)
-        if sel.size == 0:
+        Rk = R_k.astype(np.float32)
+        tk = t_k.astype(np.float32)
+        xk, yk, zk = (Rk[i, 0] * X[0] + Rk[i, 1] * X[1] + Rk[i, 2] * X[2] + tk[i] for i in range(3))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            iz = np.float32(1.0) / zk
+            uk = np.float32(cam_k.fx) * xk * iz + np.float32(cam_k.cx)
+            vk = np.float32(cam_k.fy) * yk * iz + np.float32(cam_k.cy)
+            ok = (zk > zmin) & (uk >= 0) & (uk < wk) & (vk >= 0) & (vk < hk)
+        del xk, yk, iz
+        if not ok.any():
             continue
-        u_s, v_s, z_s = uk[sel], vk[sel], zk[sel]
+        uk = np.where(ok, uk, np.float32(0.5))
+        vk = np.where(ok, vk, np.float32(0.5))
         if depth_k is not None:
-            ix = np.minimum(u_s.astype(np.int64), wk - 1)
-            iy = np.minimum(v_s.astype(np.int64), hk - 1)
-            D = depth_k[iy, ix].astype(np.float64)
+            ix = np.minimum(uk.astype(np.int32), wk - 1)
+            iy = np.minimum(vk.astype(np.int32), hk - 1)
+            D = depth_k.reshape(-1).take(iy * wk + ix)
+            del ix, iy
             with np.errstate(invalid="ignore"):
-                agree = np.isfinite(D) & (D > 0) & (np.abs(D - z_s) <= tol * z_s)
-            sel, u_s, v_s = sel[agree], u_s[agree], v_s[agree]
-            if sel.size == 0:
+                ok &= (D > 0) & (np.abs(D - zk) <= tol * zk)  # NaN D compares False
+            del D
+            if not ok.any():
                 continue
         # angular closeness at X between the rays to the novel and the reference centres
-        c_k = -R_k.T @ t_k
-        to_ref = c_k - X[sel]
-        to_ref /= np.linalg.norm(to_ref, axis=1, keepdims=True)
-        cos = np.einsum("ij,ij->i", to_ref, to_novel[sel])
-        angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        w_k = (1.0 / (1.0 + angle_deg)).astype(np.float32)
-        # bilinear sample of the photo (pixel-index maps = COLMAP - 0.5)
-        pix = idx[sel]
-        map_x.reshape(-1)[pix] = u_s - 0.5
-        map_y.reshape(-1)[pix] = v_s - 0.5
-        sampled = cv2.remap(photo, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        col = sampled.reshape(-1, 3)[pix]
-        map_x.reshape(-1)[pix] = -1.0
-        map_y.reshape(-1)[pix] = -1.0
+        ck = (-R_k.T @ t_k).astype(np.float32)
+        r = [ck[i] - X[i] for i in range(3)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos = (r[0] * to_novel[0] + r[1] * to_novel[1] + r[2] * to_novel[2]) / np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2)
+            del r
+            angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+            w_k = np.where(ok, np.float32(1.0) / (np.float32(1.0) + angle_deg), np.float32(0.0)).astype(np.float32)
+        del cos, angle_deg
+        # bilinear sample of the photo (pixel-index maps = COLMAP - 0.5); rejected pixels sample
+        # its top-left pixel and get weight 0
+        if full:
+            mx, my = (uk - 0.5).reshape(H, W), (vk - 0.5).reshape(H, W)
+        else:
+            map_x[idx] = uk - 0.5
+            map_y[idx] = vk - 0.5
+            mx, my = map_x.reshape(H, W), map_y.reshape(H, W)
+        sampled = cv2.remap(photo, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        col = sampled.reshape(-1, 3) if full else sampled.reshape(-1, 3)[idx]
+        del sampled, uk, vk
 
-        acc[sel] += w_k[:, None] * col
-        wsum[sel] += w_k
-        better = w_k > best_w[sel]
-        bsel = sel[better]
-        best_w[bsel] = w_k[better]
-        best_src[bsel] = int(ref.index)
+        acc += w_k[:, None] * col
+        wsum += w_k
+        better = w_k > best_w
+        np.copyto(best_w, w_k, where=better)
+        best_src[better] = int(ref.index)
         if best_col is not None:
-            best_col[bsel] = col[better]
+            np.copyto(best_col, col, where=better[:, None])
 
     hit = wsum > 0
-    pix = idx[hit]
     if settings.blend == "best":
-        colours = best_col[hit]
+        colours = best_col
     else:
-        colours = acc[hit] / wsum[hit, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            colours = acc / wsum[:, None]
     flat = refined.reshape(-1, 3)
-    flat[pix] = np.clip(colours, 0.0, 1.0)
-    weight.reshape(-1)[pix] = wsum[hit]
-    source.reshape(-1)[pix] = best_src[hit]
+    if full:
+        np.copyto(flat, np.clip(colours, 0.0, 1.0), where=hit[:, None])
+        weight.reshape(-1)[:] = wsum
+        source.reshape(-1)[:] = best_src
+    else:
+        pix = idx[hit]
+        flat[pix] = np.clip(colours[hit], 0.0, 1.0)
+        weight.reshape(-1)[pix] = wsum[hit]
+        source.reshape(-1)[pix] = best_src[hit]
     return refined, weight, source
 
 
