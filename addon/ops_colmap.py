@@ -10,6 +10,11 @@ from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, PointerPr
 from ..pipeline.blender import capture as blender_capture
 from .common import report_poi_errors
 
+try:
+    from bpy_extras.io_utils import ImportHelper
+except ImportError:  # pragma: no cover - every supported Blender has it
+    ImportHelper = object
+
 UP_AXIS_ITEMS = [
     ("NONE", "Keep COLMAP World", "Use COLMAP's coordinates as Blender's world"),
     ("CAMERAS", "Cameras' Up", "Turn the cameras' mean up direction onto +Z"),
@@ -33,12 +38,31 @@ def _settings(context):
     return getattr(context.scene, "poi_colmap", None)
 
 
+def draw_import_settings(layout, s):
+    """The import options, drawn alike in the sidebar's Capture panel and the file browser's side
+    panel (the same ``scene.poi_colmap`` properties). Labels sit above their fields so they fit the
+    default sidebar width."""
+    col = layout.column(align=True)
+    col.label(text="Photo Folder (empty: beside model)")
+    col.prop(s, "image_dir", text="")
+    col = layout.column(align=True)
+    col.label(text="Up Axis")
+    col.prop(s, "up_axis", text="")
+    if s.up_axis == "GRAVITY":
+        col.prop(s, "gravity", text="")
+    col = layout.column(align=True)
+    col.prop(s, "centre")
+    col.prop(s, "undistort")
+    col.prop(s, "background_images")
+    col.prop(s, "point_cloud")
+
+
 def _report_warnings(op, warnings):
     for w in warnings:
         op.report({"WARNING"}, w)
 
 
-class POI_OT_import_colmap(bpy.types.Operator):
+class POI_OT_import_colmap(bpy.types.Operator, ImportHelper):
     """Import a COLMAP model (cameras, images, points3D; binary or text)"""
 
     bl_idname = "poi.import_colmap"
@@ -54,6 +78,11 @@ class POI_OT_import_colmap(bpy.types.Operator):
             return self.execute(context)
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
+
+    def draw(self, context):  # the file browser's side panel
+        s = _settings(context)
+        if s is not None:
+            draw_import_settings(self.layout, s)
 
     @report_poi_errors
     def execute(self, context):
@@ -109,20 +138,18 @@ class POI_PT_capture(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 0
 
     def draw(self, context):
         layout = self.layout
         s = _settings(context)
         if s is None:
             return
-        layout.prop(s, "image_dir")
-        layout.prop(s, "up_axis")
-        if s.up_axis == "GRAVITY":
-            layout.prop(s, "gravity")
-        layout.prop(s, "centre")
-        layout.prop(s, "undistort")
-        layout.prop(s, "background_images")
-        layout.prop(s, "point_cloud")
+        draw_import_settings(layout, s)
+        image_dir = context.scene.get(blender_capture.SCENE_IMAGE_DIR_PROP)
+        if image_dir:
+            layout.label(text=f"Photos: {bpy.path.basename(str(image_dir).rstrip('/')) or image_dir}",
+                         icon="IMAGE_DATA")
         row = layout.row(align=True)
         row.operator(POI_OT_import_colmap.bl_idname, text="Import", icon="IMPORT")
         row.operator(POI_OT_export_colmap.bl_idname, text="Export", icon="EXPORT")

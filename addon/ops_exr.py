@@ -34,6 +34,8 @@ def camera_exr_path(obj) -> str:
 class PoIEXRSettings(bpy.types.PropertyGroup):
     view: EnumProperty(name="View", items=_VIEW_ITEMS, default="Overlay",
                        description="Which output of the PoI Inspect node group the compositor shows")
+    summary: StringProperty(name="Summary", default="", description="The last Inspect EXR summary")
+    summary_path: StringProperty(name="Summary Of", default="", subtype="FILE_PATH")
 
 
 class POI_OT_open_exr_in_compositor(bpy.types.Operator):
@@ -76,8 +78,11 @@ class POI_OT_inspect_exr(bpy.types.Operator):
     @report_poi_errors
     def execute(self, context):
         prefs = get_preferences(context)
-        summary = blender_compositor.summarise_exr(camera_exr_path(context.active_object),
-                                                   python_preference=prefs.python_executable if prefs else "")
+        path = camera_exr_path(context.active_object)
+        summary = blender_compositor.summarise_exr(path, python_preference=prefs.python_executable if prefs else "")
+        settings = getattr(context.scene, "poi_exr", None)
+        if settings is not None:  # shown in the View EXR panel
+            settings.summary, settings.summary_path = summary, path
         for line in summary.splitlines():
             self.report({"INFO"}, line)
         return {"FINISHED"}
@@ -89,6 +94,7 @@ class POI_PT_exr(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 5
 
     def draw(self, context):
         layout = self.layout
@@ -102,6 +108,10 @@ class POI_PT_exr(bpy.types.Panel):
         op = layout.operator(POI_OT_open_exr_in_compositor.bl_idname, icon="NODE_COMPOSITING")
         op.view = settings.view
         layout.operator(POI_OT_inspect_exr.bl_idname, icon="VIEWZOOM")
+        if settings.summary and settings.summary_path == path:
+            col = layout.box().column(align=True)
+            for line in settings.summary.splitlines()[:14]:
+                col.label(text=line.strip())
 
 
 classes = (PoIEXRSettings, POI_OT_open_exr_in_compositor, POI_OT_inspect_exr, POI_PT_exr)

@@ -48,6 +48,15 @@ class POI_OT_import_gaussians(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+def preview_unavailable_reason(context) -> str:
+    """Why Preview Through Camera is greyed out ("" when it can run)."""
+    if _gaussian_object(context) is None:
+        return "Import or train a Gaussian model first"
+    if context.scene.camera is None:
+        return "The scene has no camera to look through"
+    return ""
+
+
 class POI_OT_preview_gaussians(bpy.types.Operator):
     """Render the Gaussians through the scene camera with PoI's renderer (background job) and show the image"""
 
@@ -57,7 +66,10 @@ class POI_OT_preview_gaussians(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene.camera is not None and _gaussian_object(context) is not None
+        reason = preview_unavailable_reason(context)
+        if reason and hasattr(cls, "poll_message_set"):
+            cls.poll_message_set(reason)
+        return not reason
 
     @report_poi_errors
     def execute(self, context):
@@ -88,6 +100,7 @@ class POI_PT_gaussians(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 1
 
     def draw(self, context):
         layout = self.layout
@@ -96,6 +109,9 @@ class POI_PT_gaussians(bpy.types.Panel):
         if obj is not None:
             layout.label(text=f"{obj.name}: {len(obj.data.vertices)} Gaussians", icon="POINTCLOUD_DATA")
         layout.operator(POI_OT_preview_gaussians.bl_idname, icon="RENDER_STILL")
+        reason = preview_unavailable_reason(context)
+        if reason:
+            layout.label(text=reason, icon="INFO")
 
 
 def _menu_import(self, context):

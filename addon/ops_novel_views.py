@@ -231,23 +231,27 @@ class POI_PT_novel_views(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 2
 
     def draw(self, context):
         layout = self.layout
         props = context.scene.poi_novel_views
-        col = layout.column()
-        col.prop(props, "strategy")
-        row = col.row(align=True)
-        row.prop(props, "count")
-        row.prop(props, "seed")
+        col = layout.column(align=True)  # labels above or inside fields: they fit the default width
+        col.label(text="Strategy")
+        col.prop(props, "strategy", text="")
+        col = layout.column(align=True)
+        col.prop(props, "count")
+        col.prop(props, "seed")
         if props.strategy == "fisher":
-            col.prop(props, "model_path")
+            col.label(text="Gaussian Model (.ply)")
+            col.prop(props, "model_path", text="")
             col.prop(props, "candidates")
-            col.prop(props, "jobs_dir")
+            col.label(text="Jobs Folder")
+            col.prop(props, "jobs_dir", text="")
+        col = layout.column(align=True)
         col.prop(props, "neighbours")
-        row = col.row(align=True)
-        row.prop(props, "max_translation")
-        row.prop(props, "max_rotation_deg")
+        col.prop(props, "max_translation")
+        col.prop(props, "max_rotation_deg", text="Max Turn")
         box = layout.box()
         box.label(text="Bounds")
         box.prop(props, "use_box")
@@ -260,11 +264,11 @@ class POI_PT_novel_views(bpy.types.Panel):
         box.prop(props, "min_coverage")
         row = layout.row(align=True)
         row.enabled = props.state not in ("starting", "running")
-        row.operator(POI_OT_novel_sample.bl_idname, icon="OUTLINER_OB_CAMERA")
+        row.operator(POI_OT_novel_sample.bl_idname, text="Sample", icon="OUTLINER_OB_CAMERA")
         row.operator(POI_OT_novel_clear.bl_idname, icon="TRASH")
         row = layout.row(align=True)
-        row.operator(POI_OT_novel_add.bl_idname, icon="ADD")
-        row.operator(POI_OT_novel_lock.bl_idname, icon="LOCKED")
+        row.operator(POI_OT_novel_add.bl_idname, text="Add Here", icon="ADD")
+        row.operator(POI_OT_novel_lock.bl_idname, text="Lock", icon="LOCKED")
         row = layout.row(align=True)
         row.operator(POI_OT_novel_step.bl_idname, text="Previous", icon="TRIA_LEFT").step = -1
         row.operator(POI_OT_novel_step.bl_idname, text="Next", icon="TRIA_RIGHT").step = 1
@@ -274,9 +278,9 @@ class POI_PT_novel_views(bpy.types.Panel):
         except ImportError as exc:
             layout.label(text=f"needs {exc.name} in Blender's Python", icon="ERROR")
         layout.operator(POI_OT_novel_coverage.bl_idname, icon="POINTCLOUD_DATA")
-        row = layout.row(align=True)
-        row.prop(props, "export_dir", text="")
-        row.operator(POI_OT_novel_export.bl_idname, icon="EXPORT")
+        col = layout.column(align=True)
+        col.prop(props, "export_dir", text="")
+        col.operator(POI_OT_novel_export.bl_idname, icon="EXPORT")
         if props.workdir:
             box = layout.box()
             text = f"{props.state.capitalize()} {props.step}/{props.total}" if props.total else props.state.capitalize()

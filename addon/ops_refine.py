@@ -127,6 +127,7 @@ class POI_PT_refine(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 3
 
     def draw(self, context):
         layout = self.layout

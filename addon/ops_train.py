@@ -83,11 +83,13 @@ class POI_OT_train_start(bpy.types.Operator):
         scr = {"mode": settings.mode, "iterations": settings.iterations, "seed": settings.seed}
         if prefs is not None and prefs.device != "auto":
             scr["device"] = prefs.device
-        exported = blender_pipeline.export_scene_to_workspace(
-            context.scene, workspace, image_dir=bpy.path.abspath(settings.image_dir) if settings.image_dir else "")
-        if settings.mode != "base" and not exported["novel"]:
+        from ..pipeline.blender.novel_views import novel_camera_objects
+
+        if settings.mode != "base" and not novel_camera_objects(context.scene):  # checked before anything is written
             self.report({"ERROR"}, "no novel cameras: sample or add some first (or choose mode Base)")
             return {"CANCELLED"}
+        exported = blender_pipeline.export_scene_to_workspace(
+            context.scene, workspace, image_dir=bpy.path.abspath(settings.image_dir) if settings.image_dir else "")
         cfg = blender_pipeline.pipeline_config(context.scene, {
             "scr": scr, "gaussians": {"iterations": settings.gaussian_iterations},
             "render": render,
@@ -161,18 +163,23 @@ class POI_PT_train(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "PoI"
+    bl_order = 4
 
     def draw(self, context):
         layout = self.layout
         job = context.scene.poi_train
-        col = layout.column()
-        col.prop(job, "workspace_dir")
-        col.prop(job, "image_dir")
-        col.prop(job, "gaussian_iterations")
-        col.prop(job, "mode")
-        row = col.row(align=True)
-        row.prop(job, "iterations")
-        row.prop(job, "seed")
+        col = layout.column(align=True)  # labels above the fields: they fit the default sidebar width
+        col.label(text="Workspace")
+        col.prop(job, "workspace_dir", text="")
+        col.label(text="Photos (empty: from the import)")
+        col.prop(job, "image_dir", text="")
+        col = layout.column(align=True)
+        col.label(text="Mode")
+        col.prop(job, "mode", text="")
+        col = layout.column(align=True)
+        col.prop(job, "gaussian_iterations", text="3DGS Iter.")
+        col.prop(job, "iterations", text="SCR Iter.")
+        col.prop(job, "seed")
         active = job.state in ("starting", "running")
         row = layout.row(align=True)
         row.enabled = not active

@@ -1,8 +1,13 @@
 """Blender adapter: the "PoI Inspect" compositor node group and a compositor set-up for view EXRs.
 
-Needs Blender 5.0+ (compositor trees are ``scene.compositing_node_group``, Group Output instead of
-Composite, ``ShaderNodeMath``/``ShaderNodeMix`` instead of the old compositor nodes). ``bpy`` is
-imported inside the functions, so this module imports anywhere.
+Blender 5.0+: compositor trees are ``scene.compositing_node_group``, Group Output instead of
+Composite, ``ShaderNodeMath``/``ShaderNodeMix`` instead of the old compositor nodes; the group comes
+from the committed template (a 5.0 file). Older Blender (4.2-4.5, and 3.4 as a legacy add-on) has
+the older API (``scene.use_nodes`` + ``scene.node_tree``, Composite node, ``CompositorNodeMath`` /
+``MixRGB`` / ``MapRange`` / ``ValToRGB``): there the same group is built in code
+(:func:`build_legacy_inspect_group`). ``bpy`` is imported inside the functions, so this module
+imports anywhere. The OpenEXR module is never imported inside Blender's process (the pip build
+clashes with Blender's own OpenEXR library and crashes Blender): summaries run in the job Python.
 
 The node group is built by :func:`build_inspect_group`; ``blend_templates/build_templates.py``
 saves it into ``blend_templates/poi_inspect.blend``, which the add-on appends on demand
@@ -18,7 +23,8 @@ from ..core.errors import InputError, StageError
 INSPECT_GROUP_NAME = "PoI Inspect"
 VIEW_TREE_NAME = "PoI Inspect View"
 TEMPLATE_PATH = Path(__file__).resolve().parents[2] / "blend_templates" / "poi_inspect.blend"
-MIN_BLENDER = (5, 0, 0)
+MIN_BLENDER = (5, 0, 0)  # the template and the new compositor API; older Blender: the legacy path
+LEGACY_MIN_BLENDER = (3, 4, 0)
 
 # Outputs of the group, in order; the first is the default view.
 VIEWS = ("Overlay", "Depth View", "Error Heat Map", "Rejected")
@@ -56,15 +62,24 @@ _GROUP_OUTPUTS = (
 )
 
 
-def _bpy():
+def _bpy(legacy_ok: bool = False):
     import bpy
 
+    if legacy_ok and tuple(bpy.app.version) >= LEGACY_MIN_BLENDER:
+        return bpy
     if tuple(bpy.app.version) < MIN_BLENDER:
         raise StageError(
-            f"the PoI compositor set-up needs Blender {'.'.join(map(str, MIN_BLENDER[:2]))} or newer "
+            f"this PoI compositor function needs Blender {'.'.join(map(str, MIN_BLENDER[:2]))} or newer "
             f"(this is {bpy.app.version_string}); the EXR files themselves open in any compositor"
         )
     return bpy
+
+
+def legacy_compositor() -> bool:
+    """Whether this Blender has the compositor API before 5.0 (``scene.node_tree``)."""
+    import bpy
+
+    return tuple(bpy.app.version) < MIN_BLENDER
 
 
 def _socket(sockets, key: str):
@@ -252,11 +267,14 @@ def save_template(path=TEMPLATE_PATH) -> Path:
 
 
 def load_inspect_group(template_path=TEMPLATE_PATH):
-    """The "PoI Inspect" group: already in the file, else appended from the template .blend."""
-    bpy = _bpy()
+    """The "PoI Inspect" group: already in the file, else appended from the template .blend
+    (Blender 5.0+) or built in code (older Blender, which cannot read the 5.0 template)."""
+    bpy = _bpy(legacy_ok=True)
     group = bpy.data.node_groups.get(INSPECT_GROUP_NAME)
     if group is not None and group.library is None:
         return group
+    if legacy_compositor():
+        return build_legacy_inspect_group()
     template_path = Path(template_path)
     if not template_path.is_file():
         raise InputError(template_path, "compositor template not found (run blend_templates/build_templates.py)")
@@ -286,8 +304,9 @@ def open_exr_in_compositor(exr_path, *, scene=None, view: str = "Overlay", templ
     (appended from the template on demand) and the chosen ``view`` (one of ``VIEWS``) at the
     Group Output and a Viewer (the editor's backdrop). Layers missing from the file leave the
     group's defaults (e.g. POI = 1). On error the scene's compositor is left as it was.
+    Before Blender 5.0 the scene's own ``node_tree`` is used (Composite + Viewer nodes).
     """
-    bpy = _bpy()
+    bpy = _bpy(legacy_ok=True)
     exr_path = Path(exr_path)
     _check_exr_file(exr_path)
     if view not in VIEWS:
@@ -299,6 +318,8 @@ def open_exr_in_compositor(exr_path, *, scene=None, view: str = "Overlay", templ
         raise InputError(exr_path, f"Blender cannot load it ({exc})") from None
     image.reload()  # pick up a file rewritten by add_layers
     group = load_inspect_group(template_path)
+    if legacy_compositor():
+        return _open_legacy(scene, image, group, view, exr_path)
 
     tree = bpy.data.node_groups.new(VIEW_TREE_NAME, "CompositorNodeTree")
     try:
@@ -345,32 +366,61 @@ def _fill_view_tree(tree, image, group, view: str, exr_path: Path) -> None:
     tree.links.new(group_node.outputs[view], viewer.inputs[0])
 
 
-def summarise_exr(exr_path, python_preference: str = "") -> str:
-    """``exr_io.inspect_exr`` of a file, also from Blender, whose Python lacks the OpenEXR module.
+def _in_blender() -> bool:
+    """Whether this process is Blender (binary or bpy module): then OpenEXR must not be imported."""
+    import sys
 
-    Without OpenEXR here, the summary comes from ``python -m pipeline.io.exr inspect`` run by the
-    job Python (add-on preference, ``$POI_PYTHON`` or a ``.venv`` beside the add-on).
-    """
+    return "bpy" in sys.modules
+
+
+def summarise_exr(exr_path, python_preference: str = "") -> str:
+    """``exr_io.inspect_exr`` of a file. Inside Blender's process (whatever is on ``sys.path``) it
+    runs ``python -m pipeline.io.exr inspect`` in the job Python (add-on preference,
+    ``$POI_PYTHON``, a ``.venv`` beside the add-on, else Blender's Python in a subprocess): the pip
+    OpenEXR module loaded beside Blender's own OpenEXR crashes Blender."""
     exr_path = Path(exr_path)
     _check_exr_file(exr_path)
-    try:
-        import OpenEXR  # noqa: F401
-    except ImportError:
-        import subprocess
+    if not _in_blender():
+        try:
+            from ..io.exr import inspect_exr
+        except ImportError:
+            pass
+        else:
+            return inspect_exr(exr_path)
+    import subprocess
 
-        from ..runner.job import find_job_python
+    from ..runner.job import find_job_python
 
-        python = find_job_python(python_preference, addon_dir=Path(__file__).resolve().parents[2], module="OpenEXR")
-        proc = subprocess.run([python, "-m", "pipeline.io.exr", "inspect", str(exr_path)],
-                              cwd=str(Path(__file__).resolve().parents[2]), stdin=subprocess.DEVNULL,
-                              capture_output=True, text=True, timeout=300)
-        if proc.returncode != 0:
-            problem = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit status {proc.returncode}"
-            raise InputError(None, problem.removeprefix("error: "))
-        return proc.stdout.strip()
-    from ..io.exr import inspect_exr
+    root = Path(__file__).resolve().parents[2]
+    python = find_job_python(python_preference, addon_dir=root, module="OpenEXR")
+    proc = subprocess.run([python, "-m", "pipeline.io.exr", "inspect", str(exr_path)],
+                          cwd=str(root), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        problem = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit status {proc.returncode}"
+        raise InputError(None, problem.removeprefix("error: "))
+    return proc.stdout.strip()
 
-    return inspect_exr(exr_path)
+
+def exr_size(path) -> tuple[int, int]:
+    """``(width, height)`` of an EXR from its header's dataWindow (part 0), without OpenEXR."""
+    import struct
+
+    with open(path, "rb") as f:
+        data = f.read(1 << 20)
+    if data[:4] != EXR_MAGIC:
+        raise InputError(path, "not an OpenEXR file")
+    pos = 8
+    while pos < len(data) and data[pos] != 0:
+        end = data.index(b"\0", pos)
+        name = data[pos:end].decode("latin-1")
+        end2 = data.index(b"\0", end + 1)
+        size = struct.unpack_from("<i", data, end2 + 1)[0]
+        value = end2 + 5
+        if name == "dataWindow":
+            x0, y0, x1, y1 = struct.unpack_from("<4i", data, value)
+            return x1 - x0 + 1, y1 - y0 + 1
+        pos = value + size
+    raise InputError(path, "EXR header has no dataWindow")
 
 
 def render_inspect_png(exr_path, png_path, *, view: str = "Overlay", scene=None, template_path=TEMPLATE_PATH) -> Path:
@@ -381,9 +431,7 @@ def render_inspect_png(exr_path, png_path, *, view: str = "Overlay", scene=None,
     sRGB encoding of the compositor's linear output.
     """
     bpy = _bpy()
-    from ..io.exr import image_size, read_header
-
-    W, H = image_size(read_header(exr_path))
+    W, H = exr_size(exr_path)
     scene = scene or bpy.context.scene
     open_exr_in_compositor(exr_path, scene=scene, view=view, template_path=template_path)
     if scene.camera is None:
@@ -412,3 +460,136 @@ def render_inspect_png(exr_path, png_path, *, view: str = "Overlay", scene=None,
     if not png_path.is_file():
         raise StageError(f"{png_path}: Blender rendered no image")
     return png_path
+
+
+# ---------------------------------------------------------------- Blender before 5.0
+
+def build_legacy_inspect_group(name: str = INSPECT_GROUP_NAME):
+    """The "PoI Inspect" group with the compositor nodes of Blender before 5.0 (same inputs,
+    outputs and maths as :func:`build_inspect_group`)."""
+    bpy = _bpy(legacy_ok=True)
+    group = bpy.data.node_groups.new(name, "CompositorNodeTree")
+    interface = getattr(group, "interface", None)  # 4.0+; 3.x has group.inputs / group.outputs
+    for sock_name, sock_type, default, lo, hi, _doc in _GROUP_INPUTS:
+        item = (interface.new_socket(sock_name, in_out="INPUT", socket_type=sock_type) if interface is not None
+                else group.inputs.new(sock_type, sock_name))
+        item.default_value = default
+        if lo is not None:
+            item.min_value = lo
+        if hi is not None:
+            item.max_value = hi
+    for sock_name, sock_type, _doc in _GROUP_OUTPUTS:
+        if interface is not None:
+            interface.new_socket(sock_name, in_out="OUTPUT", socket_type=sock_type)
+        else:
+            group.outputs.new(sock_type, sock_name)
+    nodes, links = group.nodes, group.links
+    gin = nodes.new("NodeGroupInput")
+    gin.location = (-900, 0)
+    gout = nodes.new("NodeGroupOutput")
+    gout.location = (600, 0)
+
+    def math(node_name, operation, location, clamp=False):
+        node = nodes.new("CompositorNodeMath")
+        node.name = node.label = node_name
+        node.operation = operation
+        node.use_clamp = clamp
+        node.location = location
+        return node
+
+    def mix(node_name, location):
+        node = nodes.new("CompositorNodeMixRGB")
+        node.name = node.label = node_name
+        node.blend_type = "MIX"
+        node.use_clamp = True
+        node.location = location
+        return node
+
+    def map_range(node_name, location):
+        node = nodes.new("CompositorNodeMapRange")
+        node.name = node.label = node_name
+        node.use_clamp = True
+        node.location = location
+        node.inputs["To Min"].default_value = 0.0
+        node.inputs["To Max"].default_value = 1.0
+        return node
+
+    rejected = math("Rejected", "SUBTRACT", (-600, 300), clamp=True)
+    rejected.inputs[0].default_value = 1.0
+    links.new(gin.outputs["POI"], rejected.inputs[1])
+    factor = math("Overlay Factor", "MULTIPLY", (-400, 300), clamp=True)
+    links.new(rejected.outputs[0], factor.inputs[0])
+    links.new(gin.outputs["Overlay Opacity"], factor.inputs[1])
+    overlay = mix("Overlay Mix", (-150, 300))
+    links.new(factor.outputs[0], overlay.inputs[0])
+    links.new(gin.outputs["Image"], overlay.inputs[1])
+    links.new(gin.outputs["Overlay Colour"], overlay.inputs[2])
+    links.new(overlay.outputs[0], gout.inputs["Overlay"])
+    links.new(rejected.outputs[0], gout.inputs["Rejected"])
+
+    depth = map_range("Depth Range", (-400, 0))
+    links.new(gin.outputs["Depth"], depth.inputs["Value"])
+    links.new(gin.outputs["Depth Near"], depth.inputs["From Min"])
+    links.new(gin.outputs["Depth Far"], depth.inputs["From Max"])
+    links.new(depth.outputs[0], gout.inputs["Depth View"])
+
+    evaluated = math("Evaluated", "COMPARE", (-600, -300))
+    links.new(gin.outputs["ReprojError"], evaluated.inputs[0])
+    links.new(gin.outputs["ReprojError"], evaluated.inputs[1])
+    evaluated.inputs[2].default_value = 0.0
+    finite = math("Finite Error", "MINIMUM", (-600, -500))
+    links.new(gin.outputs["ReprojError"], finite.inputs[0])
+    links.new(gin.outputs["Error Max"], finite.inputs[1])
+    error = map_range("Error Range", (-400, -450))
+    links.new(finite.outputs[0], error.inputs["Value"])
+    error.inputs["From Min"].default_value = 0.0
+    links.new(gin.outputs["Error Max"], error.inputs["From Max"])
+    ramp = nodes.new("CompositorNodeValToRGB")
+    ramp.name = ramp.label = "Heat Ramp"
+    ramp.location = (-200, -450)
+    elements = ramp.color_ramp.elements
+    while len(elements) < len(HEAT_RAMP):
+        elements.new(0.5)
+    for element, (position, colour) in zip(elements, HEAT_RAMP):
+        element.position = position
+        element.color = colour
+    ramp.color_ramp.interpolation = "LINEAR"
+    links.new(error.outputs[0], ramp.inputs[0])
+    heat = mix("Heat Mix", (100, -300))
+    links.new(evaluated.outputs[0], heat.inputs[0])
+    heat.inputs[1].default_value = NO_ERROR_COLOUR
+    links.new(ramp.outputs[0], heat.inputs[2])
+    links.new(heat.outputs[0], gout.inputs["Error Heat Map"])
+    return group
+
+
+def _open_legacy(scene, image, group, view: str, exr_path: Path):
+    """Blender before 5.0: the scene's own compositor tree shows ``view`` (Composite + Viewer)."""
+    scene.use_nodes = True
+    tree = scene.node_tree
+    for node in list(tree.nodes):
+        tree.nodes.remove(node)
+    image_node = tree.nodes.new("CompositorNodeImage")
+    image_node.name = image_node.label = "PoI EXR"
+    image_node.image = image
+    image_node.location = (-400, 0)
+    passes = {s.name: s for s in image_node.outputs if s.enabled}
+    beauty = passes.get("Combined") or passes.get("Image")
+    if beauty is None:
+        raise InputError(exr_path, "has no beauty (R, G, B) layer for the compositor")
+    group_node = tree.nodes.new("CompositorNodeGroup")
+    group_node.name = "PoI Inspect"
+    group_node.node_tree = group
+    tree.links.new(beauty, group_node.inputs["Image"])
+    for pass_name, input_name in PASS_INPUTS.items():
+        if pass_name != "Image" and pass_name in passes:
+            tree.links.new(passes[pass_name], group_node.inputs[input_name])
+    composite = tree.nodes.new("CompositorNodeComposite")
+    composite.name = "Composite"
+    composite.location = (300, 0)
+    tree.links.new(group_node.outputs[view], composite.inputs[0])
+    viewer = tree.nodes.new("CompositorNodeViewer")
+    viewer.name = "Viewer"
+    viewer.location = (300, -200)
+    tree.links.new(group_node.outputs[view], viewer.inputs[0])
+    return tree

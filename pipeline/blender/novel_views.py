@@ -191,6 +191,14 @@ def clear_novel_cameras(scene, keep_locked: bool = False) -> int:
         if data is not None and data.users == 0:
             bpy.data.cameras.remove(data)
         removed += 1
+    if scene.camera is None:  # Previous/Next had made a novel camera the scene camera: fall back
+        cameras = mapping_camera_objects(scene) or sorted((o for o in scene.objects if o.type == "CAMERA"),
+                                                          key=lambda o: o.name)
+        if cameras:
+            from .capture import apply_camera_resolution
+
+            scene.camera = cameras[0]
+            apply_camera_resolution(scene, cameras[0])
     return removed
 
 

@@ -1,0 +1,135 @@
+"""Results UI: Open Workspace (load what ``pipeline/run.py`` or the Train button wrote into the
+current scene) and the Results panel (the localisation table of the loaded workspace).
+
+The work is done by :func:`pipeline.blender.workspace.load_workspace`.
+"""
+from __future__ import annotations
+
+import json
+
+import bpy
+from bpy.props import StringProperty
+
+from .common import report_poi_errors
+
+RESULTS_PROP = "poi_results"  # pipeline.blender.workspace.RESULTS_PROP
+WORKSPACE_PROP = "poi_workspace"
+MAX_ROWS = 12
+
+
+def scene_results(scene) -> dict:
+    try:
+        return json.loads(scene.get(RESULTS_PROP, "") or "{}")
+    except ValueError:
+        return {}
+
+
+class POI_OT_open_workspace(bpy.types.Operator):
+    """Load a PoI workspace (pipeline/run.py or Train): capture cameras and points, novel cameras with
+    their EXRs, the Gaussian model and the localisation results, into the current scene"""
+
+    bl_idname = "poi.open_workspace"
+    bl_label = "Open Workspace"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: StringProperty(name="Workspace", subtype="DIR_PATH", options={"SKIP_SAVE"})
+    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        if self.directory:
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    @report_poi_errors
+    def execute(self, context):
+        from ..pipeline.blender.workspace import load_workspace
+
+        if not self.directory:
+            self.report({"ERROR"}, "choose a workspace folder (the --workspace of pipeline/run.py)")
+            return {"CANCELLED"}
+        s = load_workspace(bpy.path.abspath(self.directory), context.scene)
+        for w in s["warnings"]:
+            self.report({"WARNING"}, w)
+        train = getattr(context.scene, "poi_train", None)
+        if train is not None:
+            train.workspace_dir = str(context.scene.get(WORKSPACE_PROP, ""))
+        text = f"loaded {s['cameras']} capture cameras, {s['novel']} novel cameras ({s['exrs']} with EXRs)"
+        if s["gaussians"]:
+            text += f", Gaussians {s['gaussians']!r}"
+        median = s["results"]["summary"].get("median_translation_cm")
+        if median is not None:
+            text += f"; median error {median:.1f} cm"
+        self.report({"INFO"}, text)
+        return {"FINISHED"}
+
+
+def _fmt(x: float, digits: int) -> str:
+    return "inf" if x == float("inf") else f"{x:.{digits}f}"
+
+
+class POI_PT_results(bpy.types.Panel):
+    bl_label = "Results"
+    bl_idname = "POI_PT_results"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "PoI"
+    bl_order = 6
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator(POI_OT_open_workspace.bl_idname, icon="FILE_FOLDER")
+        scene = context.scene
+        ws = str(scene.get(WORKSPACE_PROP, ""))
+        if ws:
+            layout.label(text=bpy.path.basename(ws.rstrip("/\\")) or ws, icon="FILE_FOLDER")
+        obj = context.active_object
+        if obj is not None and "poi_fraction" in obj:
+            layout.label(text=f"{obj.name}: {100 * float(obj['poi_fraction']):.0f}% pixels kept", icon="CAMERA_DATA")
+        res = scene_results(scene)
+        summary = res.get("summary") or {}
+        if not summary:
+            if ws:
+                layout.label(text="No localisation results yet", icon="INFO")
+            return
+        box = layout.box()
+        col = box.column(align=True)
+        mode = res.get("mode", "")
+        col.label(text=f"{summary.get('frames', 0)} queries" + (f", mode {mode}" if mode else ""), icon="TRACKER")
+        col.label(text=f"Median {summary.get('median_translation_cm', 0):.2f} cm / "
+                       f"{summary.get('median_rotation_deg', 0):.2f}°")
+        for key, label in (("recall_10cm_5deg", "10cm/5°"), ("recall_5cm_5deg", "5cm/5°"),
+                           ("recall_2cm_2deg", "2cm/2°"), ("recall_1cm_1deg", "1cm/1°")):
+            if key in summary:
+                row = col.row()
+                row.label(text=label)
+                row.label(text=f"{100 * summary[key]:.1f} %")
+        rows = res.get("rows") or []
+        if rows:
+            table = box.column(align=True)
+            head = table.row()
+            head.label(text="Query")
+            head.label(text="cm")
+            head.label(text="deg")
+            for r in rows[:MAX_ROWS]:
+                row = table.row()
+                row.label(text=r["name"].rsplit("/", 1)[-1])
+                row.label(text=_fmt(r["translation_cm"], 2))
+                row.label(text=_fmt(r["rotation_deg"], 2))
+            if len(rows) > MAX_ROWS:
+                table.label(text=f"... {len(rows) - MAX_ROWS} more in eval/poses.csv")
+
+
+def _menu_import(self, context):
+    self.layout.operator(POI_OT_open_workspace.bl_idname, text="PoI Workspace (run.py folder)")
+
+
+classes = (POI_OT_open_workspace, POI_PT_results)
+
+
+def register_extra():
+    bpy.types.TOPBAR_MT_file_import.append(_menu_import)
+
+
+def unregister_extra():
+    bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
