@@ -51,9 +51,9 @@ class POI_OT_import_gaussians(bpy.types.Operator, ImportHelper):
 def preview_unavailable_reason(context) -> str:
     """Why Preview Through Camera is greyed out ("" when it can run)."""
     if _gaussian_object(context) is None:
-        return "Import or train a Gaussian model first"
+        return "Needs a Gaussian model: Import"
     if context.scene.camera is None:
-        return "The scene has no camera to look through"
+        return "Needs a scene camera"
     return ""
 
 

@@ -232,3 +232,28 @@ def test_manifest_declares_network_permission_and_stays_valid():
     assert "network" in m["permissions"] and len(m["permissions"]["network"]) <= 64
     assert "wheels" not in m, "wheels are added to the built zip only (scripts/build_extension.py)"
     assert "/wheels/" in m["build"]["paths_exclude_pattern"]
+
+
+OLD_COMPOSITOR = INSPECT + r"""
+tree = bpy.context.scene.node_tree
+RESULT["version"] = list(bpy.app.version)
+RESULT["nodes"] = sorted(n.bl_idname for n in tree.nodes)
+RESULT["links"] = sorted((l.from_socket.name, l.to_node.name) for l in tree.links)
+"""
+
+
+def test_open_in_compositor_with_the_older_compositor_api(tmp_path, small_workspace):
+    """Blender 4.2-4.5 (scene.node_tree, Composite node): a bpy 4.x module in another venv, named by
+    $POI_BPY4_PYTHON (e.g. ``python3.11 -m venv v && v/bin/pip install 'bpy==4.2.*'``)."""
+    import os
+
+    python = os.environ.get("POI_BPY4_PYTHON", "")
+    if not python or not os.path.isfile(python):
+        pytest.skip("set $POI_BPY4_PYTHON to a Python with the bpy 4.x module to test the older compositor API")
+    exr = small_workspace / "novel" / "exr" / "novel_0000.exr"
+    r = run_addon_script(OLD_COMPOSITOR, tmp_path, args=[exr], python=python)
+    assert r["version"][0] == 4 and r["compositor"] == ["FINISHED"] and r["op"] == ["FINISHED"], r
+    assert r["nodes"] == ["CompositorNodeComposite", "CompositorNodeGroup", "CompositorNodeImage",
+                          "CompositorNodeViewer"], r
+    assert ("POI", "PoI Inspect") in [tuple(x) for x in r["links"]], r
+    assert not r["openexr_loaded"]

@@ -299,3 +299,19 @@ def test_training_in_mode_base_does_not_need_the_rendered_views():
 
     assert train.STAGE.dependencies({"scr": {"mode": "base"}}) == ("capture",)
     assert train.STAGE.dependencies({"scr": {"mode": "poi"}}) == ("capture", "render")
+
+
+def test_a_truncated_manifest_is_an_error_naming_it(tmp_path):
+    from pipeline.core.errors import InputError
+
+    calls = []
+    a = _stage("a", calls)
+    ctx = _ctx(tmp_path)
+    run_stage(ctx, a, registry={"a": a})
+    text = ctx.ws.manifest_path.read_text()
+    ctx.ws.manifest_path.write_text(text[: len(text) // 2])
+    with pytest.raises(InputError, match=r"manifest.json: unreadable workspace manifest .*delete it to rerun"):
+        run_stage(ctx, a, registry={"a": a})
+    ctx.ws.manifest_path.write_text("[1, 2]")
+    with pytest.raises(InputError, match="manifest.json: not a PoI workspace manifest"):
+        ctx.ws.read_manifest()
