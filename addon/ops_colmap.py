@@ -43,7 +43,7 @@ def draw_import_settings(layout, s):
     panel (the same ``scene.poi_colmap`` properties). Labels sit above their fields so they fit the
     default sidebar width."""
     col = layout.column(align=True)
-    col.label(text="Photo Folder (empty: beside model)")
+    col.label(text="Photo Folder")
     col.prop(s, "image_dir", text="")
     col = layout.column(align=True)
     col.label(text="Up Axis")

@@ -100,7 +100,7 @@ class POI_PT_exr(bpy.types.Panel):
         layout = self.layout
         path = camera_exr_path(context.active_object)
         if not path:
-            layout.label(text="Select a novel camera with an EXR", icon="INFO")
+            layout.label(text="Select a camera with an EXR", icon="INFO")
             return
         layout.label(text=bpy.path.basename(path), icon="IMAGE_DATA")
         settings = context.scene.poi_exr
@@ -110,8 +110,24 @@ class POI_PT_exr(bpy.types.Panel):
         layout.operator(POI_OT_inspect_exr.bl_idname, icon="VIEWZOOM")
         if settings.summary and settings.summary_path == path:
             col = layout.box().column(align=True)
-            for line in settings.summary.splitlines()[:14]:
-                col.label(text=line.strip())
+            for line in compact_summary(settings.summary):
+                col.label(text=line)
+
+
+def compact_summary(summary: str) -> list:
+    """The Inspect EXR summary in lines that fit the sidebar: size, layers, PoI fraction (the full
+    text goes to the Info log)."""
+    lines = []
+    for i, line in enumerate(summary.splitlines()):
+        line = line.strip()
+        if i == 0:
+            lines.append(line.rsplit(": ", 1)[-1])  # "64x36, 7 channels" without the path
+        elif line.startswith("PoI fraction"):
+            pct = line[line.find("(") + 1:].split("%")[0].strip() if "(" in line else line.split(":")[-1].strip()
+            lines.append(f"PoI: {pct} % kept")
+        elif "[" in line and ":" in line and not line.startswith(("software", "camera")):
+            lines.append(line.split(":", 1)[0])  # "Beauty [render]"
+    return lines
 
 
 classes = (PoIEXRSettings, POI_OT_open_exr_in_compositor, POI_OT_inspect_exr, POI_PT_exr)

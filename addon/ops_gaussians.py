@@ -107,7 +107,7 @@ class POI_PT_gaussians(bpy.types.Panel):
         layout.operator(POI_OT_import_gaussians.bl_idname, icon="IMPORT")
         obj = _gaussian_object(context)
         if obj is not None:
-            layout.label(text=f"{obj.name}: {len(obj.data.vertices)} Gaussians", icon="POINTCLOUD_DATA")
+            layout.label(text=f"{len(obj.data.vertices)} Gaussians", icon="POINTCLOUD_DATA")
         layout.operator(POI_OT_preview_gaussians.bl_idname, icon="RENDER_STILL")
         reason = preview_unavailable_reason(context)
         if reason:

@@ -85,7 +85,7 @@ class POI_PT_results(bpy.types.Panel):
             layout.label(text=bpy.path.basename(ws.rstrip("/\\")) or ws, icon="FILE_FOLDER")
         obj = context.active_object
         if obj is not None and "poi_fraction" in obj:
-            layout.label(text=f"{obj.name}: {100 * float(obj['poi_fraction']):.0f}% pixels kept", icon="CAMERA_DATA")
+            layout.label(text=f"{obj.name}: {100 * float(obj['poi_fraction']):.0f}% kept", icon="CAMERA_DATA")
         res = scene_results(scene)
         summary = res.get("summary") or {}
         if not summary:

@@ -28,6 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--blend", default="angle")
     ap.add_argument("--depth", default="median")
     ap.add_argument("--max-views", type=int, default=0, help="only the first N queries (0: all)")
+    ap.add_argument("--ref-depth-scale", type=int, default=1, help="render.reference_depth_scale")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
 
@@ -51,7 +52,8 @@ def main(argv=None) -> int:
     if args.max_views:
         queries = queries[: args.max_views]
     refiner = get_refiner("warp", k=args.k, depth_tolerance=args.tolerance, blend=args.blend, depth=args.depth)
-    depths = ReferenceDepths(ws, capture, model, ws.stage_entry("gaussians").get("output_key"), "auto")
+    depths = ReferenceDepths(ws, capture, model, ws.stage_entry("gaussians").get("output_key"), "auto",
+                             args.ref_depth_scale)
     rows, t_render, t_refs, t_warp = [], 0.0, 0.0, 0.0
     for q in queries:
         photo = load_image(capture.image_path(q), camera=q.camera, camera_id=q.camera_id)
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
 
     n = max(1, len(rows))
     summary = {"workspace": str(ws.root), "views": len(rows), "k": args.k, "tolerance": args.tolerance,
-               "blend": args.blend, "depth": args.depth, "warped_mean": mean("warped"),
+               "blend": args.blend, "depth": args.depth, "reference_depth_scale": args.ref_depth_scale, "warped_mean": mean("warped"),
                "psnr_raw_mean": mean("psnr_raw"), "psnr_warp_mean": mean("psnr_warp"),
                "psnr_raw_warped_px_mean": mean("psnr_raw_warped_px"),
                "psnr_warp_warped_px_mean": mean("psnr_warp_warped_px"),

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets up everything the pipeline and the tests need, idempotently:
 #   - a virtual environment in .venv with the pinned packages of requirements.txt;
-#   - Debian's `blender` package (3.4.1) for the `blender -b -P` path, where apt is available and
+#   - Debian's `blender` package (3.4.1) for the `blender -b -P` path and Xvfb, xdotool, imagemagick
+#     for the real-window test (tests/test_blender_window.py), where apt is available and
 #     we are root (skipped quietly elsewhere; the bpy module covers the Python API).
 # Usage: bash scripts/setup_env.sh
 set -euo pipefail
@@ -22,10 +23,11 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     || { echo "[setup] the venv is missing packages (see above)"; exit 1; }
   echo "$want" > "$stamp"
 fi
-if ! command -v blender >/dev/null 2>&1; then
+if ! command -v blender >/dev/null 2>&1 || ! command -v Xvfb >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && [ "${POI_SKIP_APT:-0}" != 1 ]; then
-    echo "[setup] installing Debian's blender package (for blender -b -P)"
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq blender libegl1 libgl1-mesa-dri) \
+    echo "[setup] installing Debian's blender package (for blender -b -P) and Xvfb (the real-window test)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq blender libegl1 libgl1-mesa-dri \
+      xvfb xdotool imagemagick) \
       >/tmp/poi-apt.log 2>&1 || echo "[setup] apt-get failed (see /tmp/poi-apt.log); blender -b -P tests will skip"
   else
     echo "[setup] no blender binary and no apt: blender -b -P tests will be skipped"

@@ -146,6 +146,7 @@ for m in ("capture", "compositor", "gaussians", "jobs", "novel_views", "pipeline
 RESULT["openexr_after_imports"] = sys.modules.get("OpenEXR") is not None
 RESULT["op"] = sorted(bpy.ops.poi.inspect_exr())
 RESULT["summary"] = bpy.context.scene.poi_exr.summary
+RESULT["compact"] = sys.modules[MODULE + ".addon.ops_exr"].compact_summary(RESULT["summary"])
 RESULT["compositor"] = sorted(bpy.ops.poi.open_exr_in_compositor())
 """
 
@@ -157,6 +158,8 @@ def test_inspect_exr_never_imports_openexr_in_blender(tmp_path, small_workspace,
     assert "ops_workspace" in r["modules"] and "ops_exr" in r["modules"], r
     assert not r["openexr_after_imports"] and not r["openexr_loaded"], r
     assert r["op"] == ["FINISHED"] and "POI" in r["summary"], r
+    assert r["compact"][0] == "64x36, 7 channels" and r["compact"][-1].startswith("PoI: "), r["compact"]
+    assert all(len(x) <= 31 for x in r["compact"]), r["compact"]
     assert r["compositor"] == ["FINISHED"], r
     assert "Traceback" not in r["_stderr"], r["_stderr"][-3000:]
 
@@ -223,8 +226,9 @@ def test_import_options_in_file_browser_panel_order_and_reasons(tmp_path):
     assert r["preview_poll"] is False and "Gaussian model" in r["preview_reason"], r
     assert r["problems"] == [] and r["missing"] == {}, r
     assert not any("DRAW FAILED" in x for x in r["labels"]), r["labels"]
-    # labels that fit the default sidebar width (about 34 characters of the UI font)
-    assert all(len(x) <= 36 for x in r["labels"]), [x for x in r["labels"] if len(x) > 36]
+    # labels that fit the default sidebar width (about 30 characters of the UI font; see the
+    # screenshots of tests/test_blender_window.py)
+    assert all(len(x) <= 31 for x in r["labels"]), [x for x in r["labels"] if len(x) > 31]
 
 
 def test_manifest_declares_network_permission_and_stays_valid():

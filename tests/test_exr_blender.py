@@ -197,7 +197,7 @@ def test_open_in_compositor_rejects_bad_files_and_keeps_the_scene_compositor(fre
 
 
 @pytest.mark.blender_binary
-def test_add_on_under_blender_34_reports_the_version_limit_and_inspects_via_job_python(tmp_path):
+def test_add_on_under_blender_34_opens_in_compositor_and_inspects_via_job_python(tmp_path):
     blender = shutil.which("blender")
     if blender is None:
         pytest.fail("no `blender` executable on PATH (Debian's blender 3.4 is expected here)")
@@ -219,7 +219,8 @@ bpy.context.scene.collection.objects.link(cam)
 cam['poi_exr_path'] = {str(exr)!r}
 bpy.context.view_layer.objects.active = cam
 try:
-    bpy.ops.poi.open_exr_in_compositor()
+    print('OPENED', bpy.ops.poi.open_exr_in_compositor())
+    print('NODES', sorted(n.bl_idname for n in bpy.context.scene.node_tree.nodes))
 except RuntimeError as exc:
     print('REPORTED:', exc)
 try:
@@ -234,8 +235,10 @@ print('INSPECT', bpy.ops.poi.inspect_exr())
     proc = subprocess.run([blender, "-b", "--factory-startup", "--python-expr", script],
                           capture_output=True, text=True, timeout=180, env=env)
     out = proc.stdout + proc.stderr
-    assert "REPORTED:" in proc.stdout, out
-    assert "needs Blender 5.0 or newer" in proc.stdout
+    # the older compositor API (scene.node_tree, Composite node; the group built in code: issue 18)
+    assert "OPENED {'FINISHED'}" in proc.stdout, out
+    assert ("NODES ['CompositorNodeComposite', 'CompositorNodeGroup', 'CompositorNodeImage', "
+            "'CompositorNodeViewer']") in proc.stdout, out
     assert "HAS OPENEXR" not in proc.stdout
     assert "INSPECT {'FINISHED'}" in proc.stdout, out
     assert f"PoI fraction: {exr_io.read_view_exr(exr).poi_fraction:.4f}" in out

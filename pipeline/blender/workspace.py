@@ -93,6 +93,11 @@ def load_workspace(ws, scene=None) -> dict:
                 summary["exrs"] += 1
             if v.name in fractions:
                 obj["poi_fraction"] = float(fractions[v.name])
+            mask = ws.novel_dir / "masks" / f"{v.name}.png"
+            if mask.is_file():  # the PoI mask picture of the train stage, as the Train button shows it
+                bg = obj.data.background_images.new()
+                bg.image = bpy.data.images.load(str(mask), check_existing=True)
+                obj.data.show_background_images = True
         summary["novel"] = len(views)
     if ws.gaussians_ply.is_file():
         from .gaussians import import_gaussians

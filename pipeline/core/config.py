@@ -102,8 +102,11 @@ SCHEMA: dict[str, Key] = {
                               "(mean accumulated opacity of the model). Formerly novel.min_opacity", min=0, max=1),
     "novel.seed": Key(int, 0, "random seed of the sampling", min=0),
     # ------------------------------------------------------------------ render: novel views into EXRs
-    "render.refiner": Key(str, "none", "diffusion refinement of the renders: none, difix or another registered "
-                          "backend (docs/refine.md)"),
+    "render.refiner": Key(str, "none", "refinement of the renders: none, warp (mapping photos through the model's "
+                          "depth), difix (diffusion) or another registered backend (docs/refine.md)"),
+    "render.reference_depth_scale": Key(int, 1, "refiners that need geometry (warp): render the mapping views' depth "
+                                        "at 1/scale of their resolution (faster; the warp samples it nearest)",
+                                        min=1, max=8, optional=True),
     "render.refiner_model": Key(str, "", "the refiner's model (name or path; empty: the backend's default)"),
     "render.refiner_options": Key(dict, {}, "free-form options passed to the refiner backend, e.g. "
                                   "{allow_download = false, device = \"cuda\", batch_size = 4, size_mode = \"pad\"} "

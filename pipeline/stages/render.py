@@ -78,9 +78,11 @@ class ReferenceDepths:
     depth where it has one (the demo room's exact depth), else the Gaussian model's median depth
     rendered once at the view's pose and kept in ``novel/refdepth/<view>.npz`` with the model's key."""
 
-    def __init__(self, ws, capture, model, model_key, backend: str):
+    def __init__(self, ws, capture, model, model_key, backend: str, scale: int = 1):
         self.folder = ws.novel_dir / "refdepth"
-        self.capture, self.model, self.model_key, self.backend = capture, model, str(model_key), backend
+        self.scale = max(1, int(scale))
+        self.capture, self.model, self.backend = capture, model, backend
+        self.model_key = str(model_key) + ("" if self.scale == 1 else f"/{self.scale}")
         self._memo: dict[str, np.ndarray] = {}
         self.rendered = 0
 
@@ -111,8 +113,11 @@ class ReferenceDepths:
                         return f["depth"].astype(np.float32)
             except (OSError, ValueError, KeyError):
                 pass  # unreadable or another model's: render again
+        cam = view.camera
+        if self.scale > 1:  # the same field of view at 1/scale of the pixels
+            cam = cam.scaled(max(1, round(cam.width / self.scale)), max(1, round(cam.height / self.scale)))
         with torch.no_grad():
-            r = render(self.model, view.camera, view.R, view.t, backend=self.backend, return_median_depth=True)
+            r = render(self.model, cam, view.R, view.t, backend=self.backend, return_median_depth=True)
         depth = r["median_depth"].cpu().numpy().astype(np.float32)
         with atomic_path(path, suffix=".npz") as tmp:
             np.savez(tmp, depth=depth, model_key=np.array(self.model_key))
@@ -168,7 +173,8 @@ def job(ctx: StageContext) -> dict:
     geometry = bool(getattr(refiner, "needs_geometry", False))
     mapping = capture.views_of_kind("mapping")
     backend = cfg["render"]["backend"]
-    depths = ReferenceDepths(ws, capture, model, model_key, backend) if geometry else None
+    depths = ReferenceDepths(ws, capture, model, model_key, backend,
+                             int(cfg["render"].get("reference_depth_scale", 1) or 1)) if geometry else None
     warped = []
     for i, v in enumerate(todo):
         if reporter.should_stop():
