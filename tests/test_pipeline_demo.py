@@ -179,14 +179,14 @@ def test_changed_setting_reruns_only_the_stages_that_depend_on_it(demo):
 
 def test_ablation_modes_on_the_demo_workspace(demo):
     """base / poi / por, plus 3dgs+poi because the EXRs carry a Refined layer (added here from the
-    render itself: the real refiner needs weights that cannot be fetched here)."""
+    render itself, so the fixture's workspace needs no second render stage)."""
     from pipeline.io.exr import add_layers, read_view_exr
 
     ws, _ = demo
     for f in sorted((ws / "novel" / "exr").glob("*.exr")):
         beauty = read_view_exr(f).layers["Beauty"][..., :3]
         add_layers(f, stage="test-refined", refined=np.ascontiguousarray(beauty * 0.9))
-    proc = run_cli("ablation", "--small", "--workspace", str(ws), "--modes", "base,poi,por", "--seeds", "0")
+    proc = run_cli("ablation", "--small", "--workspace", str(ws), "--modes", "base,poi,por,poi_3dgs", "--seeds", "0")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads((ws / "ablation" / "ablation.json").read_text())
     runs, table = result["runs"], result["table"]

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.config import deep_merge
+from ..core.errors import StageError
 from ..stages import evaluate as evaluate_stage
 from ..stages import run_pipeline
 from ..stages import train as train_stage
@@ -49,12 +50,19 @@ def _sub_workspace(ws: Workspace, name: str) -> Workspace:
     return sub
 
 
-def run_ablation(workspace, cfg: dict, modes=("base", "poa", "por", "poi"), seeds=(0, 1, 2)) -> dict:
-    """Run the modes for each seed (the upstream stages run first when needed)."""
+MODES = ("base", "poa", "por", "poi", "poi_3dgs")
+
+
+def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2)) -> dict:
+    """Run the modes for each seed (the upstream stages run first when needed). ``poi_3dgs`` (PoI
+    on the raw Gaussian renders) runs only when the novel views were refined."""
     ws = Workspace(workspace)
     run_pipeline(ws.root, cfg, ["capture", "gaussians", "sample", "render"])
+    unknown = sorted(set(modes) - set(MODES))
+    if unknown:
+        raise StageError(f"ablation: unknown mode(s) {', '.join(unknown)}; modes: {', '.join(MODES)}")
     order = [m for m in ("base", "poi", "por", "poa") if m in modes]  # por needs poi's count
-    if "poi" in order and refined_views(ws):  # refined renders exist: also PoI on the raw renders
+    if "poi_3dgs" in modes and refined_views(ws):  # refined renders exist: also PoI on the raw renders
         order.append("poi_3dgs")
     results = {}
     for seed in seeds:

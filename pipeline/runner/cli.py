@@ -58,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true")
     p = sub.add_parser("ablation", help="SCR modes x seeds on one workspace (base, poa, por, poi)")
     _common(p)
-    p.add_argument("--modes", default="base,poa,por,poi")
+    p.add_argument("--modes", default="base,poa,por,poi,poi_3dgs",
+                   help="poi_3dgs: PoI on the raw renders, when the novel views were refined")
     p.add_argument("--seeds", default="0,1,2")
     p = sub.add_parser("bench", help="time and memory per stage (demo and optionally a 7-Scenes folder)")
     p.add_argument("--out", required=True, help="JSON file to write")
