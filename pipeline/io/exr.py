@@ -216,14 +216,20 @@ def _reason(path: Path, exc: Exception) -> str:
     return text or type(exc).__name__
 
 
-def _read_file(path) -> tuple[dict, dict]:
-    """(header, channels) of a single-part EXR; raises InputError naming the file."""
+def _existing_exr(path) -> Path:
+    """``path`` as a Path; InputError naming it when it is missing or not an OpenEXR file."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file not found")
+    if not OpenEXR.isOpenExrFile(str(path)):
+        raise InputError(path, "not an OpenEXR file")
+    return path
+
+
+def _read_file(path) -> tuple[dict, dict]:
+    """(header, channels) of a single-part EXR; raises InputError naming the file."""
+    path = _existing_exr(path)
     try:
-        if not OpenEXR.isOpenExrFile(str(path)):
-            raise InputError(path, "not an OpenEXR file")
         with OpenEXR.File(str(path), separate_channels=True) as exr:
             if not exr.parts:  # the bindings drop a part whose pixel data cannot be read
                 raise InputError(path, "truncated or damaged: its pixel data cannot be read")
@@ -475,12 +481,8 @@ def group_layers(channels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def read_header(path) -> dict:
     """Header attributes of an EXR (no pixels), with ``channels`` as a list of channel names."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file not found")
+    path = _existing_exr(path)
     try:
-        if not OpenEXR.isOpenExrFile(str(path)):
-            raise InputError(path, "not an OpenEXR file")
         with OpenEXR.File(str(path), header_only=True) as exr:
             header = dict(exr.header())
     except InputError:
