@@ -1,7 +1,11 @@
-"""Builds blend_templates/demo_room.blend, the embedded demo scene (a textured indoor room).
+"""Builds blend_templates/demo_room.blend, the embedded demo scene (a photo-textured indoor room).
 
-Run:  .venv/bin/python blend_templates/build_demo_room.py   (or blender -b -P this file)
+Run:  .venv/bin/python blend_templates/build_demo_room.py   (or blender -b -P this file, 5.0+)
 tests/test_synthetic_scene.py checks that the committed file matches what this script builds.
+
+The file holds the room's geometry, emission materials and image datablocks (names and sizes),
+not the photographs' pixels: open_room() cuts those at run time from the CC0 HDRIs of the running
+Blender (pipeline/blender/photo_textures.py), so nothing derived from them is committed.
 """
 import os
 import sys

@@ -108,6 +108,36 @@ def test_report_localisation_and_plots(demo):
     assert "median" in report.lower() and "poi" in report.lower()
 
 
+def test_report_puts_base_and_the_default_mode_side_by_side(demo):
+    """The demo trains base beside the default mode on the same capture (compare/base/), and the
+    report has one table with both modes' figures, a sentence with the difference, one plot with
+    both CDFs and trajectories, the masks over the renders, and its stage table in pipeline order."""
+    import cv2
+
+    ws, _ = demo
+    poi = json.loads((ws / "eval" / "summary.json").read_text())
+    base = json.loads((ws / "compare" / "base" / "eval" / "summary.json").read_text())
+    sub = manifest(ws / "compare" / "base")
+    assert sub["train"]["summary"]["mode"] == "base" and sub["train"]["summary"]["novel_total"] == 0
+    assert sub["capture"]["output_key"] == manifest(ws)["capture"]["output_key"]  # the same capture
+    report = (ws / "report" / "report.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in report.splitlines() if line.startswith("| poi") or line.startswith("| base")}
+    assert set(rows) >= {"poi (default)", "base"}, report
+    for label, s in (("poi (default)", poi), ("base", base)):
+        cells = [c.strip() for c in rows[label].split("|")[1:-1]]
+        assert cells[1] == str(SMALL["query"]) and cells[2] == f"{s['median_translation_cm']:.2f}"
+        assert cells[3] == f"{s['median_rotation_deg']:.2f}" and f"{100 * s['recall_10cm_5deg']:.1f} %" in cells
+    assert "localises the 4 queries at" in report and "for **base**" in report
+    stage_rows = [line.split("|")[1].strip() for line in report.split("## Stages")[1].split("##")[0].splitlines()
+                  if line.startswith("| ") and not line.startswith("| stage")]
+    assert stage_rows == STAGES, stage_rows
+    assert "| report | (this page) |" in report and "running" not in report
+    for png in ("localisation.png", "poi_masks.png"):
+        assert f"]({png})" in report
+        img = cv2.imread(str(ws / "report" / png))
+        assert img is not None and img.shape[0] > 150 and img.std() > 5
+
+
 def test_scene_blend_opens_with_capture_novel_cameras_and_gaussians(demo):
     ws, _ = demo
     gaussians = manifest(ws)["gaussians"]["summary"]["gaussians"]
@@ -134,6 +164,7 @@ def test_rerun_skips_every_finished_stage(demo):
     proc = run_cli("demo", "--small", "--workspace", str(ws))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert all(f"[{n}] up to date, skipped" in proc.stdout for n in STAGES), proc.stdout
+    assert all(f"[base] [{n}] up to date, skipped" in proc.stdout for n in ("train", "evaluate")), proc.stdout
     after = manifest(ws)
     assert all(after[n]["finished"] == before[n]["finished"] for n in STAGES)
 
@@ -175,6 +206,8 @@ def test_changed_setting_reruns_only_the_stages_that_depend_on_it(demo):
         assert f"[{n}] up to date, skipped" in proc.stdout and after[n]["finished"] == before[n]["finished"]
     for n in ("evaluate", "report"):
         assert after[n]["finished"] > before[n]["finished"]
+    # the compared base run is localised again with the new solver, not trained again
+    assert "[base] [train] up to date, skipped" in proc.stdout and "[base] [evaluate] localise" in proc.stdout
 
 
 def test_ablation_modes_on_the_demo_workspace(demo):

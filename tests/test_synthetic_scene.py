@@ -1,5 +1,6 @@
 """The demo room: template matches its build script; renders have exact poses and depth."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,3 +127,75 @@ def test_render_is_deterministic(tmp_path):
     for v in a.views:
         assert np.array_equal(cv2.imread(str(tmp_path / "a" / v.image_path)), cv2.imread(str(tmp_path / "b" / v.image_path)))
     np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_photo_textures_come_from_the_installed_blenders_hdris(fresh_bpy):
+    """The room's photographs are cut at run time from the CC0 HDRIs inside the installed bpy
+    package (datafiles/studiolights/world, with their licence file); every image is a real picture
+    (not blank), and the template names the same images as the build script."""
+    import bpy
+
+    from pipeline.blender.demo_room import PHOTO_CROPS, fill_photo_textures
+    from pipeline.blender.photo_textures import HDRI_FILES, studiolights_dir
+
+    folder = studiolights_dir()
+    assert folder.parts[-3:] == ("datafiles", "studiolights", "world")
+    import importlib.util
+
+    package = Path(importlib.util.find_spec("bpy").origin).parent  # site-packages/bpy (the wheel's folder)
+    assert folder.is_relative_to(package), (folder, package)  # inside the installed package
+    assert all((folder / n).is_file() for n in HDRI_FILES) and "CC0" in (folder / "license.txt").read_text()
+    open_room(DEMO_ROOM_BLEND)
+    assert sorted(i.name for i in bpy.data.images if i.name in PHOTO_CROPS) == sorted(PHOTO_CROPS)
+    assert fill_photo_textures() == len(PHOTO_CROPS)
+    for name, crop in PHOTO_CROPS.items():
+        img = bpy.data.images[name]
+        assert tuple(img.size) == (crop.width, crop.height)
+        px = np.empty(crop.width * crop.height * 4, np.float32)
+        img.pixels.foreach_get(px)
+        grey = px.reshape(crop.height, crop.width, 4)[..., :3].mean(-1)
+        # photographic: spread of grey levels and local detail (gradients) everywhere in the picture
+        assert grey.std() > 0.1, name
+        assert np.median(np.abs(np.diff(grey, axis=1))) > 0.004, name
+        assert img.packed_file is not None  # a scene saved from the room keeps its photographs
+
+
+def test_missing_hdris_give_a_clear_error(fresh_bpy, tmp_path):
+    """Without the HDRIs (a Blender installation without its datafiles) the room cannot be built:
+    the error names the folder looked in and the files it needs."""
+    from pipeline.blender.photo_textures import HDRI_FILES, PhotoSource, studiolights_dir
+    from pipeline.core.errors import InputError
+
+    (tmp_path / "studiolights" / "world").mkdir(parents=True)
+    (tmp_path / "studiolights" / "world" / "city.exr").write_bytes(b"")  # one present, the rest missing
+    with pytest.raises(InputError) as err:
+        studiolights_dir(tmp_path)
+    msg = str(err.value)
+    assert str(tmp_path / "studiolights" / "world") in msg and "forest.exr" in msg and "studiolights/world" in msg
+    assert all(n in msg for n in HDRI_FILES)
+    with pytest.raises(InputError):
+        build_room(fresh_bpy.context.scene, source=PhotoSource(tmp_path))
+
+
+def test_queries_sit_in_gaps_of_the_mapping_path():
+    """``gap_views`` leaves the mapping positions nearest each query out of the ring: the same
+    number of mapping views, the queries unchanged, and every query farther along the ring from its
+    nearest mapping camera than without gaps."""
+    cfg = SyntheticCaptureConfig(n_mapping=48, n_query=8)
+    plain_map, plain_query = camera_path(cfg)
+    gap_map, gap_query = camera_path(SyntheticCaptureConfig(n_mapping=48, n_query=8, gap_views=3))
+    assert len(gap_map) == 48 and [v.name for v in gap_map] == [f"map_{i:03d}" for i in range(48)]
+    for a, b in zip(plain_query, gap_query):
+        np.testing.assert_allclose(a.R, b.R)
+        np.testing.assert_allclose(a.t, b.t)
+
+    def ring_angle(v):
+        return np.arctan2(v.centre[1] / 0.4, v.centre[0] / 0.6)
+
+    def nearest_step(mapping, q):  # angular distance along the ring to the nearest mapping camera
+        return min(abs((ring_angle(m) - ring_angle(q) + np.pi) % (2 * np.pi) - np.pi) for m in mapping)
+
+    plain_step, gap_step = 2 * np.pi / 48, 2 * np.pi / (48 + 8 * 3)
+    assert all(nearest_step(plain_map, q) <= 0.5 * plain_step + 1e-9 for q in plain_query)
+    # the gap_views ring positions nearest each query are empty: at least 1.5 ring steps to a mapping camera
+    assert all(nearest_step(gap_map, q) >= 1.5 * gap_step - 1e-9 for q in gap_query)

@@ -64,9 +64,37 @@ def nearest(room, q, k=4):
 # ---------------------------------------------------------------- the demo room: exact depth
 
 
+def view_dependent_pixels(cam, R, t, depth, margin=0.03):
+    """Pixels whose exact 3D point lies on the demo room's view-dependent ("glossy-looking") panel:
+    no warp from another viewpoint can reproduce them, by design (the filter's work)."""
+    from pipeline.blender.demo_room import GLOSS_PANEL
+
+    (cx, cy, cz), (sx, sy, sz) = GLOSS_PANEL
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64) + 0.5
+    d = np.nan_to_num(np.asarray(depth, np.float64))
+    x_cam = np.stack([(u - cam.cx) / cam.fx * d, (v - cam.cy) / cam.fy * d, d], -1)
+    world = (x_cam - np.asarray(t, np.float64).reshape(3)) @ np.asarray(R, np.float64).reshape(3, 3)
+    half = np.array([sx, sy, sz]) / 2 + margin
+    return (np.abs(world - np.array([cx, cy, cz])) <= half).all(-1) & (d > 0)
+
+
+def depth_edge_pixels(depth, ratio=1.05):
+    """Pixels within one pixel of a depth step of more than 5 %: Blender's anti-aliased render mixes
+    both surfaces there (the room's 2 cm rods are 1-2 px wide at 160 x 120), so no per-pixel depth
+    is exact for them."""
+    import cv2
+
+    d = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0)
+    k = np.ones((3, 3), np.uint8)
+    hi, lo = cv2.dilate(d, k), cv2.erode(d, k)
+    return (hi > lo * ratio) | (lo <= 0)
+
+
 def test_warp_with_exact_depth_matches_blender_render(room):
     """A query view warped with its exact depth from its 4 nearest mapping views matches Blender's
-    render of that pose to >= 30 dB on the pixels a reference accepts."""
+    render of that pose to >= 30 dB on the pixels a reference accepts, leaving out the room's
+    deliberately view-dependent panel (it looks different from every side, so no warp reproduces
+    it; it is there for the filter to reject) and the mixed pixels on depth steps (the thin rods)."""
     results = []
     for j in range(len(room[4])):
         q, render, depth, truth = novel(room, j)
@@ -76,12 +104,14 @@ def test_warp_with_exact_depth_matches_blender_render(room):
         assert refined.shape == truth.shape and weight.shape == source.shape == truth.shape[:2]
         assert ((source >= 0) == seen).all()
         np.testing.assert_array_equal(refined[~seen], render[~seen])
-        results.append((q.name, psnr(refined[seen], truth[seen]), float(seen.mean()),
-                        psnr(render, truth)))
-    report = ", ".join(f"{n}: {p:.1f} dB on {f * 100:.0f} % warped (grey render {r:.1f} dB)"
-                       for n, p, f, r in results)
+        panel = view_dependent_pixels(q.camera, q.R, q.t, depth)
+        ok = seen & ~panel & ~depth_edge_pixels(depth)
+        results.append((q.name, psnr(refined[ok], truth[ok]), float(seen.mean()), psnr(render, truth),
+                        float(panel.mean())))
+    report = ", ".join(f"{n}: {p:.1f} dB on {f * 100:.0f} % warped (grey render {r:.1f} dB, panel {g * 100:.0f} %)"
+                       for n, p, f, r, g in results)
     print("warp PSNR against Blender:", report)
-    for name, p, frac, _ in results:
+    for name, p, frac, _, _ in results:
         assert frac > 0.5, f"{name}: only {frac * 100:.0f} % of the pixels warped ({report})"
         assert p >= 30.0, f"{name}: warp PSNR {p:.2f} dB < 30 dB on the warped pixels ({report})"
 

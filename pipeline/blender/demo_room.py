@@ -1,11 +1,16 @@
-"""A synthetic textured indoor room, rendered by Blender (Cycles) into a capture with exact poses.
+"""A photo-textured indoor room, rendered by Blender (Cycles) into a capture with exact poses.
 
 This is the embedded demo scene and the test scene for every stage: it gives images, metric depth
 and camera poses that are exact by construction. The room is built in code (``build_room``) so the
 committed template ``blend_templates/demo_room.blend`` can be checked against it.
 
-Materials are emission-only procedural textures: renders are noise-free at a few samples (the
-samples only anti-alias) and view-independent, which is what 3DGS and SCR expect of a static scene.
+Its walls, floor, ceiling and objects show photographs: flat views cut from the eight CC0 HDRIs
+(Poly Haven) that every Blender ships in ``datafiles/studiolights/world`` (:mod:`.photo_textures`),
+found in the running Blender at run time. Materials are emission-only: renders are noise-free at a
+few samples (the samples only anti-alias) and view-independent, which is what 3DGS and SCR expect
+of a static scene -- except one deliberately view-dependent ("glossy-looking") panel and a few thin
+rods, which the Gaussian model gets wrong so that the PoI filter has something to reject. The
+capture path leaves gaps in the mapping trajectory where the queries are (``gap_views``).
 
 Blender adapter: needs ``bpy`` (the bpy module or a real Blender); imported lazily.
 """
@@ -24,9 +29,13 @@ from ..core.camera import PinholeCamera, blender_matrix_from_pose, blender_param
 from ..core.capture import Capture, View, read_capture_json, write_capture_json  # noqa: F401 (re-exported)
 from ..core.color import linear_to_srgb
 from ..core.depth import depth_path, sparse_points_from_depth
+from .photo_textures import PhotoCrop, PhotoSource, fill_image
 
 ROOM_COLLECTION = "PoI Demo Room"
 ROOM_SIZE = (4.0, 3.0, 2.5)
+# The view-dependent ("glossy-looking") panel on the west wall, a few centimetres proud of it:
+# (centre, size) in metres.
+GLOSS_PANEL = ((-ROOM_SIZE[0] / 2 + 0.05, 0.1, 1.35), (0.03, 0.9, 0.7))
 TEMPLATE_MIN_VERSION = (5, 0, 0)  # the Blender version that saved demo_room.blend
 DEMO_ROOM_BLEND = Path(__file__).resolve().parents[2] / "blend_templates" / "demo_room.blend"  # x, y, z extent in metres; floor at z = 0, centred on x = y = 0
 
@@ -44,12 +53,65 @@ class SyntheticCaptureConfig:
     # Extra mapping cameras looking up (pitch +0.3 rad over the first ring, same ellipse, headings
     # shifted by half a step): n_mapping_up more views that observe the tops of the walls.
     n_mapping_up: int = 0
+    # Gaps in the mapping trajectory: the ring gets gap_views more positions per query, and the
+    # gap_views positions nearest each query are left out (0: queries between mapping views).
+    gap_views: int = 0
 
 
 # ------------------------------------------------------------------------------------- scene build
 
-def _emission_material(bpy, name: str, kind: str, colours, scale: float):
-    """An emission material whose colour is a procedural texture (kind: checker/brick/voronoi/noise/wave)."""
+# Every surface's photograph: a flat view cut from one of Blender's own studio-light HDRIs
+# (photo_textures.py; CC0, Poly Haven). Sizes follow the surfaces' proportions (about 100-130 px
+# per metre on the walls: the capture's 320 px views see ~140 px per metre at 1.5 m).
+PHOTO_CROPS = {
+    "PoI Photo Floor": PhotoCrop("sunset.exr", 0.25, -55.0, 90.0, 512, 384),
+    "PoI Photo Ceiling": PhotoCrop("forest.exr", 0.30, 45.0, 90.0, 512, 384),
+    "PoI Photo Wall North": PhotoCrop("interior.exr", 0.30, -5.0, 100.0, 512, 320),
+    "PoI Photo Wall South": PhotoCrop("courtyard.exr", 0.62, 0.0, 100.0, 512, 320),
+    "PoI Photo Wall East": PhotoCrop("forest.exr", 0.55, 0.0, 90.0, 384, 320),
+    "PoI Photo Wall West": PhotoCrop("city.exr", 0.30, 5.0, 90.0, 384, 320),
+    "PoI Photo Box A": PhotoCrop("sunrise.exr", 0.30, -10.0, 100.0, 384, 256),
+    "PoI Photo Box B": PhotoCrop("interior.exr", 0.85, -15.0, 100.0, 384, 256),
+    "PoI Photo Pillar": PhotoCrop("sunset.exr", 0.90, 0.0, 60.0, 384, 256),
+    "PoI Photo Shelf": PhotoCrop("courtyard.exr", 0.20, -10.0, 90.0, 384, 256),
+    "PoI Photo Rods": PhotoCrop("sunrise.exr", 0.70, 0.0, 60.0, 256, 256),
+    "PoI Photo Gloss": PhotoCrop("night.exr", 0.50, 0.0, 80.0, 256, 192),
+}
+# The view-dependent ("glossy-looking") panel: emission brightens towards white at grazing angles
+# (Layer Weight facing), which a low-degree Gaussian model cannot reproduce from every side.
+GLOSS_BLEND = 0.35
+
+
+def photo_source(datafiles=None) -> PhotoSource:
+    """The HDRIs of the running Blender (an InputError naming the folders when they are absent)."""
+    return PhotoSource(datafiles)
+
+
+def _photo_image(bpy, name: str, source: PhotoSource):
+    crop = PHOTO_CROPS[name]
+    img = bpy.data.images.get(name)
+    if img is None:
+        img = bpy.data.images.new(name, crop.width, crop.height, alpha=False, float_buffer=False)
+    fill_image(img, source.texture(crop))
+    return img
+
+
+def fill_photo_textures(source: PhotoSource | None = None) -> int:
+    """Cut the room's photographs into its image datablocks (the committed template holds the
+    images' names and sizes, not their pixels: those come from the installed Blender at run time)."""
+    import bpy
+
+    names = [n for n in PHOTO_CROPS if bpy.data.images.get(n) is not None]
+    if names:
+        source = source or photo_source()
+        for n in names:
+            _photo_image(bpy, n, source)
+    return len(names)
+
+
+def _photo_material(bpy, name: str, image, gloss: bool = False):
+    """An emission material showing ``image`` through the mesh's UVs (noise-free, view-independent
+    unless ``gloss``)."""
     mat = bpy.data.materials.new(name)
     mat.use_nodes = True
     nt = mat.node_tree
@@ -58,65 +120,33 @@ def _emission_material(bpy, name: str, kind: str, colours, scale: float):
     emit = nt.nodes.new("ShaderNodeEmission")
     emit.inputs["Strength"].default_value = 1.0
     coord = nt.nodes.new("ShaderNodeTexCoord")
-    c1, c2 = colours
-    if kind == "checker":
-        tex = nt.nodes.new("ShaderNodeTexChecker")
-        tex.inputs["Color1"].default_value = (*c1, 1.0)
-        tex.inputs["Color2"].default_value = (*c2, 1.0)
-        tex.inputs["Scale"].default_value = scale
-        colour_out = tex.outputs["Color"]
-    elif kind == "brick":
-        tex = nt.nodes.new("ShaderNodeTexBrick")
-        tex.inputs["Color1"].default_value = (*c1, 1.0)
-        tex.inputs["Color2"].default_value = (*c2, 1.0)
-        tex.inputs["Mortar"].default_value = (0.9, 0.9, 0.85, 1.0)
-        tex.inputs["Scale"].default_value = scale
-        colour_out = tex.outputs["Color"]
-    else:
-        if kind == "voronoi":
-            tex = nt.nodes.new("ShaderNodeTexVoronoi")
-            fac = tex.outputs["Distance"]
-        elif kind == "wave":
-            tex = nt.nodes.new("ShaderNodeTexWave")
-            tex.inputs["Distortion"].default_value = 4.0
-            fac = tex.outputs["Fac"]
-        else:
-            tex = nt.nodes.new("ShaderNodeTexNoise")
-            tex.inputs["Detail"].default_value = 6.0
-            fac = tex.outputs["Fac"]
-        tex.inputs["Scale"].default_value = scale
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color = (*c1, 1.0)
-        ramp.color_ramp.elements[1].color = (*c2, 1.0)
-        nt.links.new(fac, ramp.inputs["Fac"])
-        colour_out = ramp.outputs["Color"]
-    nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
-    # Random-coloured cells over the pattern make every patch of the room distinctive.
-    cells = nt.nodes.new("ShaderNodeTexVoronoi")
-    cells.inputs["Scale"].default_value = 2.0 * scale
-    nt.links.new(coord.outputs["Object"], cells.inputs["Vector"])
-    mix = nt.nodes.new("ShaderNodeMixRGB")
-    mix.blend_type = "MULTIPLY"
-    mix.inputs["Fac"].default_value = 0.85  # strong: grey levels differ per cell (SCR sees grey)
-    nt.links.new(colour_out, mix.inputs["Color1"])
-    nt.links.new(cells.outputs["Color"], mix.inputs["Color2"])
-    nt.links.new(mix.outputs["Color"], emit.inputs["Color"])
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tex.interpolation = "Linear"
+    tex.extension = "EXTEND"
+    nt.links.new(coord.outputs["UV"], tex.inputs["Vector"])
+    colour = tex.outputs["Color"]
+    if gloss:
+        weight = nt.nodes.new("ShaderNodeLayerWeight")
+        weight.inputs["Blend"].default_value = GLOSS_BLEND
+        mix = nt.nodes.new("ShaderNodeMixRGB")
+        mix.blend_type = "MIX"
+        mix.inputs["Color2"].default_value = (0.95, 0.95, 1.0, 1.0)
+        nt.links.new(weight.outputs["Facing"], mix.inputs["Fac"])
+        nt.links.new(colour, mix.inputs["Color1"])
+        colour = mix.outputs["Color"]
+    nt.links.new(colour, emit.inputs["Color"])
     nt.links.new(emit.outputs["Emission"], out.inputs["Surface"])
     return mat
 
 
-def _box(bpy, collection, name, size, location, material):
-    import bmesh
-
+def _mesh_object(bpy, collection, name, verts, faces, uvs, material, location=(0.0, 0.0, 0.0)):
     mesh = bpy.data.meshes.new(name)
-    bm = bmesh.new()
-    bmesh.ops.create_cube(bm, size=1.0)
-    for v in bm.verts:
-        v.co.x *= size[0]
-        v.co.y *= size[1]
-        v.co.z *= size[2]
-    bm.to_mesh(mesh)
-    bm.free()
+    mesh.from_pydata([tuple(v) for v in verts], [], [tuple(f) for f in faces])
+    mesh.update()
+    layer = mesh.uv_layers.new(name="UVMap")
+    flat = [c for face_uvs in uvs for uv in face_uvs for c in uv]
+    layer.data.foreach_set("uv", flat)
     mesh.materials.append(material)
     obj = bpy.data.objects.new(name, mesh)
     obj.location = location
@@ -124,51 +154,66 @@ def _box(bpy, collection, name, size, location, material):
     return obj
 
 
+def _box(bpy, collection, name, size, location, material):
+    """A box whose six faces each show their own part of the photograph (a 3 x 2 atlas)."""
+    hx, hy, hz = (s / 2.0 for s in size)
+    verts = [(-hx, -hy, -hz), (hx, -hy, -hz), (hx, hy, -hz), (-hx, hy, -hz),
+             (-hx, -hy, hz), (hx, -hy, hz), (hx, hy, hz), (-hx, hy, hz)]
+    faces = [(0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7), (3, 2, 1, 0)]
+    uvs = []
+    for k in range(6):
+        u0, v0 = (k % 3) / 3.0, (k // 3) / 2.0
+        uvs.append([(u0, v0), (u0 + 1 / 3.0, v0), (u0 + 1 / 3.0, v0 + 0.5), (u0, v0 + 0.5)])
+    return _mesh_object(bpy, collection, name, verts, faces, uvs, material, location)
+
+
 def _plane(bpy, collection, name, corners, material):
-    mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata([tuple(c) for c in corners], [], [(0, 1, 2, 3)])
-    mesh.update()
-    mesh.materials.append(material)
-    obj = bpy.data.objects.new(name, mesh)
-    collection.objects.link(obj)
-    return obj
+    """A quad (corners: bottom-left, bottom-right, top-right, top-left as seen from inside the room)
+    showing the whole photograph."""
+    return _mesh_object(bpy, collection, name, corners, [(0, 1, 2, 3)], [[(0, 0), (1, 0), (1, 1), (0, 1)]], material)
 
 
-def build_room(scene=None):
+def build_room(scene=None, source: PhotoSource | None = None):
     """Build the demo room into ``scene`` (default: the current scene) and return its collection.
 
-    Walls, floor and ceiling each carry a distinct procedural texture; a few boxes and a pillar add
-    parallax. Deterministic: the same call builds the same scene.
+    Walls, floor and ceiling each carry a photograph (cut from the HDRIs of the running Blender);
+    boxes, a pillar and a shelf add parallax; thin rods and a view-dependent ("glossy-looking")
+    panel are what a Gaussian model renders wrongly, for the PoI filter to reject. Deterministic:
+    the same call builds the same scene.
     """
     import bpy
 
     scene = scene or bpy.context.scene
+    source = source or photo_source()
     coll = bpy.data.collections.get(ROOM_COLLECTION)
     if coll is None:
         coll = bpy.data.collections.new(ROOM_COLLECTION)
         scene.collection.children.link(coll)
     sx, sy, sz = ROOM_SIZE[0] / 2, ROOM_SIZE[1] / 2, ROOM_SIZE[2]
-    m = {
-        "floor": _emission_material(bpy, "PoI Floor", "checker", ((0.55, 0.42, 0.3), (0.12, 0.09, 0.07)), 6.0),
-        "ceiling": _emission_material(bpy, "PoI Ceiling", "noise", ((0.9, 0.9, 0.85), (0.5, 0.55, 0.6)), 3.0),
-        "north": _emission_material(bpy, "PoI Wall North", "checker", ((0.8, 0.3, 0.2), (0.3, 0.1, 0.08)), 5.0),
-        "south": _emission_material(bpy, "PoI Wall South", "voronoi", ((0.05, 0.2, 0.45), (0.8, 0.85, 0.9)), 5.0),
-        "east": _emission_material(bpy, "PoI Wall East", "wave", ((0.03, 0.15, 0.05), (1.0, 0.95, 0.5)), 2.5),
-        "west": _emission_material(bpy, "PoI Wall West", "noise", ((0.15, 0.02, 0.2), (1.0, 0.85, 0.3)), 4.0),
-        "box_a": _emission_material(bpy, "PoI Box A", "checker", ((0.9, 0.9, 0.9), (0.1, 0.3, 0.7)), 8.0),
-        "box_b": _emission_material(bpy, "PoI Box B", "voronoi", ((0.9, 0.3, 0.1), (0.1, 0.1, 0.1)), 9.0),
-        "pillar": _emission_material(bpy, "PoI Pillar", "wave", ((0.3, 0.3, 0.32), (0.9, 0.9, 0.85)), 7.0),
-    }
-    _plane(bpy, coll, "Floor", [(-sx, -sy, 0), (sx, -sy, 0), (sx, sy, 0), (-sx, sy, 0)], m["floor"])
-    _plane(bpy, coll, "Ceiling", [(-sx, -sy, sz), (-sx, sy, sz), (sx, sy, sz), (sx, -sy, sz)], m["ceiling"])
-    _plane(bpy, coll, "Wall North", [(-sx, sy, 0), (sx, sy, 0), (sx, sy, sz), (-sx, sy, sz)], m["north"])
-    _plane(bpy, coll, "Wall South", [(sx, -sy, 0), (-sx, -sy, 0), (-sx, -sy, sz), (sx, -sy, sz)], m["south"])
-    _plane(bpy, coll, "Wall East", [(sx, sy, 0), (sx, -sy, 0), (sx, -sy, sz), (sx, sy, sz)], m["east"])
-    _plane(bpy, coll, "Wall West", [(-sx, -sy, 0), (-sx, sy, 0), (-sx, sy, sz), (-sx, -sy, sz)], m["west"])
-    _box(bpy, coll, "Box A", (0.6, 0.5, 0.7), (1.3, 0.9, 0.35), m["box_a"])
-    _box(bpy, coll, "Box B", (0.5, 0.8, 0.45), (-1.4, -0.8, 0.225), m["box_b"])
-    _box(bpy, coll, "Pillar", (0.25, 0.25, 2.5), (-1.2, 1.0, 1.25), m["pillar"])
-    _box(bpy, coll, "Shelf", (1.0, 0.3, 0.15), (0.4, -1.3, 1.3), m["box_a"])
+
+    def mat(key, gloss=False):
+        return _photo_material(bpy, f"PoI {key}", _photo_image(bpy, f"PoI Photo {key}", source), gloss=gloss)
+
+    m = {k: mat(k) for k in ("Floor", "Ceiling", "Wall North", "Wall South", "Wall East", "Wall West", "Box A",
+                             "Box B", "Pillar", "Shelf", "Rods")}
+    m["Gloss"] = mat("Gloss", gloss=True)
+    _plane(bpy, coll, "Floor", [(-sx, -sy, 0), (sx, -sy, 0), (sx, sy, 0), (-sx, sy, 0)], m["Floor"])
+    _plane(bpy, coll, "Ceiling", [(-sx, -sy, sz), (-sx, sy, sz), (sx, sy, sz), (sx, -sy, sz)], m["Ceiling"])
+    _plane(bpy, coll, "Wall North", [(-sx, sy, 0), (sx, sy, 0), (sx, sy, sz), (-sx, sy, sz)], m["Wall North"])
+    _plane(bpy, coll, "Wall South", [(sx, -sy, 0), (-sx, -sy, 0), (-sx, -sy, sz), (sx, -sy, sz)], m["Wall South"])
+    _plane(bpy, coll, "Wall East", [(sx, sy, 0), (sx, -sy, 0), (sx, -sy, sz), (sx, sy, sz)], m["Wall East"])
+    _plane(bpy, coll, "Wall West", [(-sx, -sy, 0), (-sx, sy, 0), (-sx, sy, sz), (-sx, -sy, sz)], m["Wall West"])
+    _box(bpy, coll, "Box A", (0.6, 0.5, 0.7), (1.3, 0.9, 0.35), m["Box A"])
+    _box(bpy, coll, "Box B", (0.5, 0.8, 0.45), (-1.4, -0.8, 0.225), m["Box B"])
+    _box(bpy, coll, "Pillar", (0.25, 0.25, 2.5), (-1.2, 1.0, 1.25), m["Pillar"])
+    _box(bpy, coll, "Shelf", (1.0, 0.3, 0.15), (0.4, -1.3, 1.3), m["Shelf"])
+    # Thin things (2 cm poles and a 1.5 cm rail in front of the east wall): too thin for a model
+    # trained at 160 px, so the novel views smear them over the wall behind.
+    for i, y in enumerate((-0.95, -0.7, -0.45)):
+        _box(bpy, coll, f"Rod {i + 1}", (0.02, 0.02, 2.0), (1.7, y, 1.0), m["Rods"])
+    _box(bpy, coll, "Rail", (0.015, 0.7, 0.015), (1.7, -0.7, 1.6), m["Rods"])
+    # The glossy-looking panel on the west wall, a few centimetres proud of it.
+    _box(bpy, coll, "Gloss Panel", GLOSS_PANEL[1], GLOSS_PANEL[0], m["Gloss"])
     world = bpy.data.worlds.new("PoI Demo World")
     world.use_nodes = True
     bg = world.node_tree.nodes.get("Background")
@@ -184,7 +229,9 @@ def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
     """Mapping and query cameras inside the room, looking outwards at the walls.
 
     Mapping cameras lie on an ellipse around the room centre; queries lie between them, at other
-    heights and headings, so none coincides with a mapping view.
+    heights and headings, so none coincides with a mapping view. With ``gap_views`` the ring has
+    ``n_mapping + n_query * gap_views`` positions and the ``gap_views`` nearest each query are left
+    out: every query sits in a gap of the mapping trajectory (what novel views are for).
     """
     rng = np.random.default_rng(cfg.seed)
     f = cfg.width / 2.0 / math.tan(math.radians(cfg.fov_deg) / 2.0)
@@ -197,20 +244,28 @@ def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
         R, t = look_at_pose(eye, target, up=(0.0, 0.0, 1.0))
         return View(name=name, camera=cam, R=R, t=t, image_path=f"images/{name}.png", kind=kind)
 
+    query_specs = []
+    for j in range(cfg.n_query):
+        phi = 2 * math.pi * (j + 0.5) / cfg.n_query + rng.uniform(-0.1, 0.1)
+        query_specs.append((phi, 1.3 + rng.uniform(-0.12, 0.12), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.0)))
+    gap = max(0, int(cfg.gap_views)) if cfg.n_query else 0
+    slots = cfg.n_mapping + cfg.n_query * gap
+    left_out: set[int] = set()
+    for phi_q, *_ in query_specs[: cfg.n_query if gap else 0]:
+        ring = np.array([2 * math.pi * i / slots for i in range(slots)])
+        dist = np.abs((ring - phi_q + math.pi) % (2 * math.pi) - math.pi)
+        free = [int(i) for i in np.argsort(dist, kind="stable") if int(i) not in left_out]
+        left_out.update(free[:gap])
     mapping = []
-    for i in range(cfg.n_mapping):
-        phi = 2 * math.pi * i / cfg.n_mapping
+    for i in [i for i in range(slots) if i not in left_out]:
+        phi = 2 * math.pi * i / slots
         mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), -0.25 + 0.2 * math.sin(5 * phi),
-                            f"map_{i:03d}", "mapping"))
+                            f"map_{len(mapping):03d}", "mapping"))
     for i in range(cfg.n_mapping_up):
         phi = 2 * math.pi * (i + 0.5) / cfg.n_mapping_up
         mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), 0.05 + 0.2 * math.sin(5 * phi),
-                            f"map_{cfg.n_mapping + i:03d}", "mapping"))
-    query = []
-    for j in range(cfg.n_query):
-        phi = 2 * math.pi * (j + 0.5) / cfg.n_query + rng.uniform(-0.1, 0.1)
-        query.append(make(phi, 1.3 + rng.uniform(-0.12, 0.12), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.0),
-                          f"query_{j:03d}", "query"))
+                            f"map_{len(mapping):03d}", "mapping"))
+    query = [make(phi, h, dh, p, f"query_{j:03d}", "query") for j, (phi, h, dh, p) in enumerate(query_specs)]
     return mapping, query
 
 
@@ -336,6 +391,7 @@ def open_room(blend_path: str | os.PathLike | None = None):
         path = Path("")
     if path.is_file():
         bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+        fill_photo_textures()  # the template names its images; their pixels come from this Blender
     else:
         if blend_path is not None:
             from ..core.errors import InputError
@@ -343,6 +399,10 @@ def open_room(blend_path: str | os.PathLike | None = None):
             raise InputError(path, "demo room .blend not found")
         bpy.ops.wm.read_factory_settings(use_empty=True)
         build_room(bpy.context.scene)
+    for name in PHOTO_CROPS:  # a .blend saved from this scene (the workspace's scene.blend) keeps the photos
+        img = bpy.data.images.get(name)
+        if img is not None and img.packed_file is None:
+            img.pack()
     return bpy.context.scene
 
 
@@ -363,9 +423,11 @@ def describe_room() -> dict:
         }
     mats = {}
     for m in sorted({m for o in coll.all_objects if o.type == "MESH" for m in o.data.materials}, key=lambda m: m.name):
-        mats[m.name] = sorted((n.bl_idname, round(float(n.inputs["Scale"].default_value), 4) if "Scale" in n.inputs else None)
+        mats[m.name] = sorted((n.bl_idname, round(float(n.inputs["Scale"].default_value), 4) if "Scale" in n.inputs else None,
+                               n.image.name if getattr(n, "image", None) is not None else None)
                               for n in m.node_tree.nodes)
-    return {"objects": objs, "materials": mats}
+    images = {n: list(bpy.data.images[n].size) for n in sorted(PHOTO_CROPS) if n in bpy.data.images}
+    return {"objects": objs, "materials": mats, "images": images}
 
 
 @contextlib.contextmanager

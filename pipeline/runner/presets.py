@@ -1,12 +1,20 @@
 """Config presets of the commands (layered over the defaults, under a config file and --set)."""
 
-# The demo command's own settings over the defaults (the demo room is small: SCR has time for a
-# longer schedule than on a real scene, and needs it: measured 87 cm at 1500, 31 cm at 5000).
-DEMO = {"scene": {"source": "demo"}, "scr": {"iterations": 5000}}
-# Reduced sizes for CI and quick looks (--small).
+# The demo command's own settings over the defaults. The photo-textured room converges faster than
+# the former procedural one (mapping median 2.5 px after 3000 iterations, base mode), and the demo
+# trains SCR twice (the default mode and base beside it): 3000 iterations each; a 20k cap on the
+# Gaussians keeps the 3DGS stage's time (the photographs densify the model to any cap quickly).
+DEMO = {"scene": {"source": "demo"}, "scr": {"iterations": 3000}, "gaussians": {"max_gaussians": 20000}}
+# Reduced sizes for CI and quick looks (--small): they exercise every stage, not the accuracy (at
+# 96 x 72 SCR has 12 x 9 feature cells per image: the queries are metres off; 160 x 120 with 24
+# mapping views and 1000 SCR iterations, ten times the CI time, was still 1.7 m off). They override
+# every key DEMO sets, so a config file of SMALL_DEMO alone is `demo --small`.
 SMALL_DEMO = {
     "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
-    "gaussians": {"iterations": 300, "max_side": 96},
+    "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 20000},
     "novel": {"count": 8},
     "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}},
 }
+# The SCR modes the demo trains and evaluates beside the default mode, on the same capture and
+# novel views (compare/<mode>/); the report puts them side by side.
+DEMO_COMPARE = ("base",)

@@ -1,5 +1,7 @@
-"""The run's report: a Markdown page with the localisation table, stage timings, PoI statistics and
-pictures (error plots from the evaluation, a contact sheet of novel views with their PoI masks)."""
+"""The run's report: a Markdown page with the localisation table (the run's mode and any mode
+compared beside it, :mod:`.compare`), a sentence stating the measured difference, stage timings in
+pipeline order, PoI statistics and pictures (both modes' error CDFs and estimated trajectories in
+one plot, a contact sheet of novel views with their PoI masks over the renders)."""
 from __future__ import annotations
 
 import csv
@@ -61,7 +63,9 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
         pair = cv2.resize(pair, (tile_width * 2, max(1, int(round(pair.shape[0] * scale)))), interpolation=cv2.INTER_AREA)
         label = f"{f.stem}: kept {100 * float((~rejected).mean()):.0f}%"
         pair = (np.clip(pair, 0, 1) * 255).astype(np.uint8)
-        cv2.putText(pair, label, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+        cv2.rectangle(pair, (0, 0), (tw + 8, th + 8), (0, 0, 0), -1)  # a dark band: readable on any render
+        cv2.putText(pair, label, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(pair)
     if not tiles:
         return None
@@ -74,6 +78,14 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
     return save_image_atomic(out_path, sheet)
 
 
+COMPARE_DIR = "compare"
+SHARED_STAGES = ("capture", "gaussians", "sample", "render")
+# scr keys that differ between the workspace's run and a compared mode's by design
+MODE_KEYS = ("mode", "export_layers", "por_count")
+# pipeline order (pipeline.stages.STAGE_NAMES; not imported: the stages import this module)
+STAGE_ORDER = ("capture", "gaussians", "sample", "render", "train", "evaluate", "report")
+
+
 def _fmt(v, digits=2):
     if v is None:
         return "-"
@@ -82,29 +94,212 @@ def _fmt(v, digits=2):
     return str(v)
 
 
+def _scr_without_mode(scr: dict) -> dict:
+    return {k: v for k, v in (scr or {}).items() if k not in MODE_KEYS}
+
+
+def current_comparisons(ws: Workspace, cfg: dict) -> dict[str, Path]:
+    """``{mode: its sub-workspace}`` for every mode compared beside the run (``compare/<mode>/``)
+    whose evaluation is done and used the workspace's current capture and novel views and the same
+    settings apart from the mode."""
+    out: dict[str, Path] = {}
+    folder = ws.root / COMPARE_DIR
+    if not folder.is_dir():
+        return out
+    for sub_root in sorted(p for p in folder.iterdir() if p.is_dir()):
+        sub = Workspace(sub_root)
+        try:
+            sub_cfg = json.loads((sub_root / "config.json").read_text())
+            m = sub.read_manifest()["stages"]
+        except Exception:  # noqa: BLE001 (an unreadable comparison is not shown)
+            continue
+        if any(m.get(s, {}).get("status") != "done" for s in ("train", "evaluate")):
+            continue
+        same_upstream = all(m.get(s, {}).get("output_key") == ws.stage_entry(s).get("output_key") for s in SHARED_STAGES)
+        same_settings = (_scr_without_mode(sub_cfg.get("scr")) == _scr_without_mode(cfg.get("scr"))
+                         and sub_cfg.get("evaluate") == cfg.get("evaluate"))
+        mode = (sub_cfg.get("scr") or {}).get("mode")
+        if same_upstream and same_settings and mode and (sub.eval_dir / "poses.csv").is_file():
+            out[str(mode)] = sub_root
+    return out
+
+
+def read_poses(path: Path) -> list[dict]:
+    """``eval/poses.csv`` as rows with float errors and ``est``/``gt`` centres."""
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            rows.append({"name": r["name"], "translation_cm": float(r["translation_cm"]),
+                         "rotation_deg": float(r["rotation_deg"]),
+                         "est": np.array([float(r["est_x"]), float(r["est_y"]), float(r["est_z"])]),
+                         "gt": np.array([float(r["gt_x"]), float(r["gt_y"]), float(r["gt_z"])])})
+    return rows
+
+
 def localisation_table(summary: dict) -> list[str]:
+    """One run's localisation figures as a Markdown table."""
     if not summary:
         return ["(no evaluation yet)"]
-    rec = {k[len("recall_"):]: v for k, v in summary.items() if k.startswith("recall_")}
-    head = "| queries | median t (cm) | median R (deg) | " + " | ".join(rec.keys()) + " |"
-    sep = "|" + "---|" * (3 + len(rec))
-    row = (f"| {summary.get('frames', '-')} | {_fmt(summary.get('median_translation_cm'))} | "
-           f"{_fmt(summary.get('median_rotation_deg'))} | " + " | ".join(f"{100 * float(v):.1f} %" for v in rec.values()) + " |")
-    return [head, sep, row]
+    return modes_table([{"label": "-", "summary": summary}], with_mode=False)
+
+
+def modes_table(runs: list[dict], with_mode: bool = True) -> list[str]:
+    """One table of every run (``label``, ``summary``, optional ``train``): queries, medians,
+    recalls, novel pixels kept, SCR training time."""
+    recalls = [k for k in runs[0]["summary"] if k.startswith("recall_")]
+    names = [k[len("recall_"):].replace("cm_", "cm/").replace("deg", "°") for k in recalls]
+    head = (["mode"] if with_mode else []) + ["queries", "median t (cm)", "median R (deg)"] + names
+    extra = with_mode and any(r.get("train") for r in runs)
+    if extra:
+        head += ["novel cells kept", "SCR training (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in runs:
+        s = r["summary"]
+        cells = ([r["label"]] if with_mode else []) + [str(s.get("frames", "-")), _fmt(s.get("median_translation_cm")),
+                                                       _fmt(s.get("median_rotation_deg"))]
+        cells += [f"{100 * float(s[k]):.1f} %" for k in recalls]
+        if extra:
+            t = r.get("train") or {}
+            kept = "-" if not t.get("novel_total") else f"{100 * float(t.get('poi_fraction') or 0):.1f} %"
+            cells += [kept, _fmt(t.get("seconds"), 0)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def comparison_sentence(main: dict, other: dict) -> str:
+    """One sentence stating the measured difference between the run's mode and another."""
+    a, b = main["summary"], other["summary"]
+    ta, tb = a.get("median_translation_cm"), b.get("median_translation_cm")
+    ra, rb = a.get("median_rotation_deg"), b.get("median_rotation_deg")
+    if ta is None or tb is None:
+        return ""
+    if not (np.isfinite(ta) and np.isfinite(tb)):
+        diff = "a median that is not finite for one of them"
+    elif abs(ta - tb) < 0.005:
+        diff = "the same median translation error"
+    else:
+        diff = f"{abs(ta - tb):.2f} cm {'lower' if ta < tb else 'higher'} median translation error"
+    rec = "recall_10cm_5deg"
+    recall = ""
+    if rec in a and rec in b:
+        recall = (f"; {100 * a[rec]:.1f} % of the queries within 10 cm / 5° against {100 * b[rec]:.1f} %")
+    return (f"On the same capture and novel views, **{main['label']}** localises the {a.get('frames')} queries at "
+            f"{_fmt(ta)} cm / {_fmt(ra)}° (median) against {_fmt(tb)} cm / {_fmt(rb)}° for **{other['label']}**: "
+            f"{diff}{recall}.")
+
+
+def comparison_plot(runs: list[dict], out_path: Path, mapping_centres: np.ndarray | None = None,
+                    title: str = "") -> Path:
+    """Both modes in one figure: translation and rotation error CDFs, and the top view of the
+    query cameras (true centres, each mode's estimates joined to them, the mapping path)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from ..core.atomic import atomic_path
+
+    colours = ["tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple"]
+    fig = Figure(figsize=(14, 4.6))
+    ax_t, ax_r, ax_p = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1, 1, 1.25]})
+    limits = {"translation_cm": 0.0, "rotation_deg": 0.0}
+    for i, r in enumerate(runs):
+        c = colours[i % len(colours)]
+        for ax, key in ((ax_t, "translation_cm"), (ax_r, "rotation_deg")):
+            v = np.sort([p[key] for p in r["poses"]])
+            frac = np.arange(1, len(v) + 1) / len(v)
+            finite = np.isfinite(v)
+            unit = "cm" if key == "translation_cm" else "°"
+            ax.step(np.concatenate([[0.0], v[finite]]), np.concatenate([[0.0], frac[finite]]), where="post", color=c,
+                    lw=2, label=f"{r['label']} (median {_fmt(r['summary'].get('median_' + key))} {unit})")
+            if finite.any():
+                limits[key] = max(limits[key], float(np.max(v[finite])))
+    for ax, key, unit, thr in ((ax_t, "translation_cm", "cm", 10.0), (ax_r, "rotation_deg", "deg", 5.0)):
+        ax.axvline(thr, color="grey", ls="--", lw=1)
+        ax.set_xlim(0, max(min(limits[key] * 1.05, 4 * thr), thr * 1.2))
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(f"{key.split('_')[0]} error ({unit})")
+        ax.set_ylabel("fraction of queries")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    ax_t.set_title("translation error, CDF")
+    ax_r.set_title("rotation error, CDF")
+    if mapping_centres is not None and len(mapping_centres):
+        ax_p.plot(mapping_centres[:, 0], mapping_centres[:, 1], ".", color="0.65", ms=4, label="mapping cameras")
+    gt = np.array([p["gt"] for p in runs[0]["poses"]])
+    ax_p.plot(gt[:, 0], gt[:, 1], "ko", ms=6, mfc="none", mew=1.5, label="queries (true)")
+    for i, r in enumerate(runs):
+        c = colours[i % len(colours)]
+        est = np.array([p["est"] for p in r["poses"]])
+        g = np.array([p["gt"] for p in r["poses"]])
+        ok = np.all(np.isfinite(est), axis=1)
+        for e, t in zip(est[ok], g[ok]):
+            ax_p.plot([t[0], e[0]], [t[1], e[1]], "-", color=c, lw=1, alpha=0.7)
+        ax_p.plot(est[ok, 0], est[ok, 1], "x", color=c, ms=7, mew=2, label=f"{r['label']} estimates")
+    ax_p.set_aspect("equal", adjustable="datalim")
+    ax_p.set_xlabel("x (m)")
+    ax_p.set_ylabel("y (m)")
+    ax_p.set_title("camera centres, top view")
+    ax_p.grid(True, alpha=0.3)
+    ax_p.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_path(out_path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    return out_path
+
+
+def _stage_rows(stages: dict) -> list[str]:
+    rows = []
+    for name in [n for n in STAGE_ORDER if n in stages] + [n for n in stages if n not in STAGE_ORDER]:
+        e = stages[name]
+        if name == "report":  # this page is being written: its own entry says 'running'
+            rows.append("| report | (this page) | - | - |")
+            continue
+        mem = e.get("peak_rss_mb", {})
+        rows.append(f"| {name} | {e.get('status')} | {_fmt(e.get('seconds'), 1)} | {mem.get('self', '-')} / "
+                    f"{mem.get('children', '-')} |")
+    return rows
+
+
+def _mode_label(mode: str | None) -> str:
+    from ..core.config import SCHEMA
+
+    return f"{mode} (default)" if mode == SCHEMA["scr.mode"].default else str(mode)
 
 
 def write_report(ws: Workspace, cfg: dict) -> Path:
+    from ..core.capture import read_capture_json
+
     manifest = ws.read_manifest()
     summary = _read_json(ws.eval_dir / "summary.json")
     stages = manifest.get("stages", {})
+    train = stages.get("train", {}).get("summary", {})
     lines = ["# PoI report", "", f"Workspace: `{ws.root}`  ", f"Scene source: {cfg['scene']['source']} "
              f"{cfg['scene'].get('path') or ''}", "", "## Localisation of the query images", ""]
-    lines += localisation_table(summary)
+    runs = []
+    if summary and (ws.eval_dir / "poses.csv").is_file():
+        runs.append({"label": _mode_label(cfg["scr"].get("mode")), "summary": summary, "train": train,
+                     "poses": read_poses(ws.eval_dir / "poses.csv")})
+        for mode, sub_root in current_comparisons(ws, cfg).items():
+            sub = Workspace(sub_root)
+            runs.append({"label": _mode_label(mode), "summary": _read_json(sub.eval_dir / "summary.json"),
+                         "train": sub.stage_entry("train").get("summary", {}),
+                         "poses": read_poses(sub.eval_dir / "poses.csv"), "workspace": sub_root})
+    if runs:
+        lines += modes_table(runs)
+        for other in runs[1:]:
+            lines += ["", comparison_sentence(runs[0], other)]
+        if len(runs) > 1:
+            lines += ["", "Every mode trained on the same mapping views (the modes that use novel views on the same "
+                      f"novel views) with seed {cfg['scr'].get('seed')} and was evaluated on the same queries; the "
+                      "compared runs are in " + ", ".join(f"`{os.path.relpath(r['workspace'], ws.root)}/`"
+                                                          for r in runs[1:]) + "."]
+    else:
+        lines += localisation_table(summary)
     lines += ["", "## Stages", "", "| stage | status | seconds | peak memory (MiB, self / children) |", "|---|---|---|---|"]
-    for name, e in stages.items():
-        mem = e.get("peak_rss_mb", {})
-        lines.append(f"| {name} | {e.get('status')} | {_fmt(e.get('seconds'), 1)} | {mem.get('self', '-')} / {mem.get('children', '-')} |")
-    train = stages.get("train", {}).get("summary", {})
+    lines += _stage_rows(stages)
     if train:
         lines += ["", "## PoI filter", "",
                   f"Mode `{train.get('mode')}`: {train.get('poi_kept')} of {train.get('novel_total')} novel pixels "
@@ -115,11 +310,21 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
         lines += ["", f"Gaussian model: {g.get('gaussians')} Gaussians; held-out PSNR "
                       f"{_fmt(g['heldout'].get('psnr'))} dB on {g['heldout'].get('views')} query views."]
     pictures = []
+    if runs:
+        centres = None
+        try:
+            cap = read_capture_json(ws.capture_dir / "capture.json")
+            centres = np.array([v.centre for v in cap.views_of_kind("mapping")])
+        except (OSError, ValueError, KeyError):
+            pass
+        plot = comparison_plot(runs, ws.report_dir / "localisation.png", centres,
+                               title=" vs ".join(r["label"] for r in runs) if len(runs) > 1 else runs[0]["label"])
+        pictures.append(("Localisation: error CDFs and estimated camera centres"
+                         + (" of both modes" if len(runs) > 1 else ""), plot))
     sheet = poi_contact_sheet(ws, ws.report_dir / "poi_masks.png")
     if sheet is not None:
-        pictures.append(("Novel views and their PoI masks (rejected pixels in red)", sheet))
-    for png in sorted(ws.eval_dir.glob("*.png")):
-        pictures.append((png.stem.replace("_", " "), png))
+        pictures.append(("Novel views (left) and their PoI masks over the render (right: rejected pixels in red)",
+                         sheet))
     if pictures:
         lines += ["", "## Pictures", ""]
         for title, p in pictures:

@@ -65,7 +65,7 @@ def _from_demo(ctx: StageContext) -> Capture:
     d = ctx.section("demo")
     sc = SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
                                 height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
-                                sparse_points=int(d["sparse_points"]))
+                                sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)))
     return render_synthetic_capture(ctx.ws.capture_dir, sc)
 
 
@@ -132,6 +132,12 @@ def inputs(ctx: StageContext) -> list[Path]:
         from ..blender.demo_room import DEMO_ROOM_BLEND
 
         files.append(DEMO_ROOM_BLEND)
+        try:  # the photographs of its walls: the HDRIs of the Blender that renders it
+            from ..blender.photo_textures import PhotoSource
+
+            files += PhotoSource().files()
+        except ImportError:  # no bpy here: the capture stage cannot run anyway
+            pass
     elif source in ("colmap", "7scenes") and scene.get("path"):
         folder = Path(scene["path"]).expanduser()
         files += [p for p in folder.iterdir() if p.is_file()] if folder.is_dir() else [folder]

@@ -1,0 +1,65 @@
+"""Other SCR modes beside a workspace's own run, on the same capture and novel views (the demo
+puts ``base`` next to the default mode).
+
+Each mode trains and is evaluated in ``compare/<mode>/``, a sub-workspace that links the
+workspace's capture, Gaussian model and novel views and carries their manifest entries: the
+``train`` and ``evaluate`` stages run there exactly as in the workspace itself (background jobs,
+checkpoints and resume, skipped while current), with ``scr.mode`` set to the mode. The report
+(:func:`.report.current_comparisons`) shows every mode whose run used the workspace's current capture and settings.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..core.config import deep_merge
+from ..stages import STAGE_NAMES, run_pipeline
+from .report import COMPARE_DIR, SHARED_STAGES
+from .workspace import Workspace
+
+SHARED_FOLDERS = ("capture", "gaussians", "novel")
+
+
+def comparison_workspace(ws: Workspace, mode: str) -> Workspace:
+    """``compare/<mode>/``: links to the workspace's shared folders and a copy of their stages'
+    manifest entries (refreshed on every call, so a changed capture makes the mode run again)."""
+    sub = Workspace(ws.root / COMPARE_DIR / mode)
+    sub.root.mkdir(parents=True, exist_ok=True)
+    for folder in SHARED_FOLDERS:
+        link = sub.root / folder
+        if not link.exists() and not link.is_symlink():
+            os.symlink(os.path.relpath(ws.root / folder, sub.root), link, target_is_directory=True)
+    for name in SHARED_STAGES:
+        entry = ws.stage_entry(name)
+        if entry:
+            sub.update_stage(name, replace=True, **entry)
+    return sub
+
+
+def comparison_config(cfg: dict, mode: str) -> dict:
+    return deep_merge(cfg, {"scr": {"mode": mode, "export_layers": False}})
+
+
+def run_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False) -> list[str]:
+    """Train and evaluate each of ``modes`` beside the workspace's own run; returns the modes that
+    ran (the others were current)."""
+    ws = Workspace(workspace)
+    ran = []
+    for mode in [m for m in modes if m != cfg["scr"].get("mode")]:
+        sub = comparison_workspace(ws, mode)
+
+        def log(msg, mode=mode):
+            print(f"[{mode}] {msg}", flush=True)
+
+        outcomes = run_pipeline(sub.root, comparison_config(cfg, mode), ["train", "evaluate"], force=force, log=log)
+        if any(not o.skipped for o in outcomes):
+            ran.append(mode)
+    return ran
+
+
+def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False) -> None:
+    """Every stage of the workspace, with ``modes`` trained and evaluated beside it before the
+    report (which puts them side by side)."""
+    run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n != "report"], force=force)
+    ran = run_comparison(workspace, cfg, modes, force=force)
+    run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
