@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", default="median")
     ap.add_argument("--max-views", type=int, default=0, help="only the first N queries (0: all)")
     ap.add_argument("--ref-depth-scale", type=int, default=1, help="render.reference_depth_scale")
+    ap.add_argument("--pool", default="shared", choices=("nearest", "shared"),
+                    help="render.reference_pool; shared: the pool is each query's nearest mapping view, as the "
+                         "render stage makes it from the views it renders")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
 
@@ -40,7 +43,7 @@ def main(argv=None) -> int:
     from pipeline.gaussians.train import load_image, psnr
     from pipeline.runner.workspace import Workspace
     from pipeline.stages.base import load_capture
-    from pipeline.stages.render import ReferenceDepths, references_for, refine_view
+    from pipeline.stages.render import ReferenceDepths, reference_choice, references_for, refine_view
     from pipeline.views.refine import get_refiner
     from pipeline.views.refiner_base import RefineRequest
 
@@ -54,6 +57,8 @@ def main(argv=None) -> int:
     refiner = get_refiner("warp", k=args.k, depth_tolerance=args.tolerance, blend=args.blend, depth=args.depth)
     depths = ReferenceDepths(ws, capture, model, ws.stage_entry("gaussians").get("output_key"), "auto",
                              args.ref_depth_scale)
+    if args.pool == "shared":  # the render stage's pool, made from the views it renders (here the queries)
+        members = sorted({reference_choice(refiner, [v], mapping)[v.name][0] for v in queries})
     rows, t_render, t_refs, t_warp = [], 0.0, 0.0, 0.0
     for q in queries:
         photo = load_image(capture.image_path(q), camera=q.camera, camera_id=q.camera_id)
@@ -61,7 +66,11 @@ def main(argv=None) -> int:
         with torch.no_grad():
             r = render(model, q.camera, q.R, q.t, return_median_depth=True)
         t1 = time.perf_counter()
-        refs = references_for(refiner, q, mapping, capture, depths)
+        chosen = None
+        if args.pool == "shared":
+            sub = [mapping[i] for i in members]
+            chosen = [members[j] for j in reference_choice(refiner, [q], sub)[q.name]]
+        refs = references_for(refiner, q, mapping, capture, depths, chosen)
         t2 = time.perf_counter()
         req = RefineRequest(image=r["rgb"].clamp(0, 1).numpy(), camera=q.camera, R=q.R, t=q.t,
                             alpha=r["alpha"].numpy(), depth=r["depth"].numpy(),
@@ -83,7 +92,8 @@ def main(argv=None) -> int:
 
     n = max(1, len(rows))
     summary = {"workspace": str(ws.root), "views": len(rows), "k": args.k, "tolerance": args.tolerance,
-               "blend": args.blend, "depth": args.depth, "reference_depth_scale": args.ref_depth_scale, "warped_mean": mean("warped"),
+               "blend": args.blend, "depth": args.depth, "reference_depth_scale": args.ref_depth_scale, "reference_pool": args.pool,
+               "warped_mean": mean("warped"),
                "psnr_raw_mean": mean("psnr_raw"), "psnr_warp_mean": mean("psnr_warp"),
                "psnr_raw_warped_px_mean": mean("psnr_raw_warped_px"),
                "psnr_warp_warped_px_mean": mean("psnr_warp_warped_px"),

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything the pipeline and the tests need, idempotently:
 #   - a virtual environment in .venv with the pinned packages of requirements.txt;
+#   - ray (requirements-ray.txt, optional: `--engine ray` of batch and ablation; POI_SKIP_RAY=1 skips it);
 #   - Debian's `blender` package (3.4.1) for the `blender -b -P` path and Xvfb, xdotool, imagemagick
 #     for the real-window test (tests/test_blender_window.py), where apt is available and
 #     we are root (skipped quietly elsewhere; the bpy module covers the Python API).
@@ -22,6 +23,21 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -c "import bpy, numpy, cv2, OpenEXR, pycolmap, torch" \
     || { echo "[setup] the venv is missing packages (see above)"; exit 1; }
   echo "$want" > "$stamp"
+fi
+# Optional: ray for `--engine ray` (requirements-ray.txt; the pinned packages as constraints).
+if [ "${POI_SKIP_RAY:-0}" != 1 ]; then
+  stamp_ray=.venv/.requirements-ray.sha
+  want_ray=$(cat requirements.txt requirements-ray.txt | sha256sum | cut -d' ' -f1)
+  if [ "$(cat "$stamp_ray" 2>/dev/null)" != "$want_ray" ]; then
+    echo "[setup] installing requirements-ray.txt into .venv (--engine ray)"
+    .venv/bin/python -m pip install --quiet --disable-pip-version-check -r requirements-ray.txt -c requirements.txt 2>&1 \
+      | grep -v "^WARNING: Location" || true
+    if .venv/bin/python -c "import ray" 2>/dev/null; then
+      echo "$want_ray" > "$stamp_ray"
+    else
+      echo "[setup] ray did not install (see above): --engine ray and tests/test_engine_ray.py are unavailable"
+    fi
+  fi
 fi
 if ! command -v blender >/dev/null 2>&1 || ! command -v Xvfb >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && [ "${POI_SKIP_APT:-0}" != 1 ]; then

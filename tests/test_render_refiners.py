@@ -74,3 +74,28 @@ def test_references_are_the_k_nearest_mapping_views_and_none_is_an_error_naming_
     with pytest.raises(StageError, match=r"\[render\] the refiner 'warp' takes its references from the mapping views"):
         references_for(warp, novel, [], capture, None)
     assert references_for(IdentityRefiner(), novel, [], capture, None) == []
+
+
+def test_a_shared_reference_pool_takes_each_views_nearest_and_at_most_one_reference_per_view():
+    """render.reference_pool = "shared": references come from the views that are some novel view's
+    nearest, so the reference depths to render are at most one per novel view; each view keeps its
+    own nearest first. The names of the chosen references enter the view's render key."""
+    from pipeline.stages.render import reference_choice, view_render_key
+
+    cam = PinholeCamera(16, 12, 20.0, 20.0, 8.0, 6.0)
+    mapping = [View(f"m{i:02d}.png", cam, np.eye(3), np.array([-0.05 * i, 0.0, 0.0])) for i in range(40)]
+    novel = [View(f"novel_{j:04d}", cam, np.eye(3), np.array([-0.5 * j - 0.01, 0.0, 0.0]), kind="novel")
+             for j in range(4)]  # centres at x = 0.01, 0.51, 1.01, 1.51: nearest m00, m10, m20, m30
+    warp = get_refiner("warp", k=3)
+    nearest = reference_choice(warp, novel, mapping, "nearest")
+    shared = reference_choice(warp, novel, mapping, "shared")
+    assert nearest["novel_0001"] == [10, 11, 9]
+    assert sorted({i for refs in nearest.values() for i in refs}) == [0, 1, 2, 9, 10, 11, 19, 20, 21, 29, 30, 31]
+    assert shared["novel_0001"] == [10, 20, 0]  # its nearest, then the nearest of the pool {0, 10, 20, 30}
+    assert sorted({i for refs in shared.values() for i in refs}) == [0, 10, 20, 30]
+    assert all(shared[v.name][0] == nearest[v.name][0] for v in novel)
+    with pytest.raises(StageError, match="reference_pool: expected nearest or shared"):
+        reference_choice(warp, novel, mapping, "all")
+    assert reference_choice(IdentityRefiner(), novel, mapping, "shared") == {}
+    key = view_render_key(novel[1], "model", {"refiner": "warp"})
+    assert view_render_key(novel[1], "model", {"refiner": "warp"}, ["m10.png", "m00.png", "m20.png"]) != key

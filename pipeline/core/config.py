@@ -68,13 +68,17 @@ SCHEMA: dict[str, Key] = {
     # ------------------------------------------------------------------ demo: the demo room's capture
     # SCR needs the 320x240 (its features are 8x8 cells; at 160x120 it did not localise at all); 48
     # mapping views keep the 3DGS model's held-out views covered.
-    "demo.n_mapping": Key(int, 48, "demo room: number of mapping views", min=1),
+    "demo.n_mapping": Key(int, 96, "demo room: number of mapping views (the photo room's gap queries: 8.7 cm with 96, "
+                          "18.8 cm with 48, base mode, README)", min=1),
     "demo.n_query": Key(int, 8, "demo room: number of query views", min=0),
     "demo.width": Key(int, 320, "demo room: image width (px); SCR needs 320x240, its features are 8x8 cells", min=8),
     "demo.height": Key(int, 240, "demo room: image height (px)", min=8),
     "demo.samples": Key(int, 4, "demo room: Cycles samples per pixel (they only anti-alias)", min=1),
     "demo.seed": Key(int, 0, "demo room: random seed of the camera placement", min=0),
     "demo.sparse_points": Key(int, 4000, "demo room: sparse points of its COLMAP model", min=0),
+    "demo.gap_views": Key(int, 3, "demo room: mapping positions left out around each query (the queries sit in gaps "
+                          "of the mapping trajectory, which novel views fill; 0: queries between mapping views)",
+                          min=0),
     # ------------------------------------------------------------------ gaussians: the 3DGS model
     "gaussians.ply": Key(str, "", "an existing .ply to import instead of training"),
     "gaussians.depth_weight": Key(float, 0.0, "depth loss weight where the capture has depth registered to its images "
@@ -107,6 +111,12 @@ SCHEMA: dict[str, Key] = {
     "render.reference_depth_scale": Key(int, 1, "refiners that need geometry (warp): render the mapping views' depth "
                                         "at 1/scale of their resolution (faster; the warp samples it nearest)",
                                         min=1, max=8, optional=True),
+    "render.reference_pool": Key(str, "shared", "refiners that need geometry (warp): which mapping views a novel "
+                                 "view may take its k references from: shared (the k nearest among the views that "
+                                 "are some novel view's nearest: at most one reference depth per novel view to "
+                                 "render, and more diverse references; measured better, docs/refine.md) or nearest "
+                                 "(the k nearest of all)",
+                                 choices=("nearest", "shared"), optional=True),
     "render.refiner_model": Key(str, "", "the refiner's model (name or path; empty: the backend's default)"),
     "render.refiner_options": Key(dict, {}, "free-form options passed to the refiner backend, e.g. "
                                   "{allow_download = false, device = \"cuda\", batch_size = 4, size_mode = \"pad\"} "

@@ -694,7 +694,9 @@ def train_gaussians(capture, config: TrainConfig | None = None, images=None, pro
     stats = DensifyStats.zeros(len(params["means"]))
     exposure = exposure_opt = None
     if config.exposure:
-        exposure = ExposureModel(hidden=config.exposure_hidden)
+        with torch.random.fork_rng(devices=[]):  # its MLP's initial weights: seeded (runs repeat to the digit)
+            torch.manual_seed(config.seed)
+            exposure = ExposureModel(hidden=config.exposure_hidden)
         exposure_opt = torch.optim.Adam(exposure.parameters(), lr=config.lr_exposure)
         exposure.set_reference(hists)  # training images' mean transform = identity (exposure.py)
     start, elapsed = 0, 0.0

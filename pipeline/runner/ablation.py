@@ -19,7 +19,8 @@ from ..stages import evaluate as evaluate_stage
 from ..stages import run_pipeline
 from ..stages import train as train_stage
 from ..stages.base import StageContext
-from .workspace import Workspace, write_json_atomic
+from .engine import LocalEngine, ProgressFile, Task, task_resources
+from .workspace import Workspace, fingerprint, write_json_atomic
 
 
 class _PrintReporter:
@@ -27,8 +28,10 @@ class _PrintReporter:
         self.workdir = Path(workdir)
         self.label = label
         self._last = 0
+        self.status = ProgressFile(self.workdir)  # stage, iteration, ETA for a monitor (--engine ray)
 
     def progress(self, step, total, **metrics):
+        self.status.update(step, total)
         if total and (step == total or step - self._last >= max(1, total // 10)):
             self._last = step
             extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())
@@ -53,42 +56,20 @@ def _sub_workspace(ws: Workspace, name: str) -> Workspace:
 MODES = ("base", "poa", "por", "poi", "poi_3dgs")
 
 
-def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2)) -> dict:
-    """Run the modes for each seed (the upstream stages run first when needed). ``poi_3dgs`` (PoI
-    on the raw Gaussian renders) runs only when the novel views were refined."""
+UPSTREAM = "upstream"
+
+
+def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None) -> dict:
+    """Run the modes for each seed (the upstream stages run first when needed, once). ``poi_3dgs``
+    (PoI on the raw Gaussian renders) runs only when the novel views were refined. ``engine``:
+    where the runs execute (default: here, one after another; :mod:`.engine`)."""
     ws = Workspace(workspace)
-    run_pipeline(ws.root, cfg, ["capture", "gaussians", "sample", "render"])
     unknown = sorted(set(modes) - set(MODES))
     if unknown:
         raise StageError(f"ablation: unknown mode(s) {', '.join(unknown)}; modes: {', '.join(MODES)}")
-    order = [m for m in ("base", "poi", "por", "poa") if m in modes]  # por needs poi's count
-    if "poi_3dgs" in modes and refined_views(ws):  # refined renders exist: also PoI on the raw renders
-        order.append("poi_3dgs")
-    results = {}
-    for seed in seeds:
-        kept = None
-        for mode in order:
-            name = f"{mode}_s{seed}"
-            sub = _sub_workspace(ws, name)
-            scr = {"mode": "poi" if mode == "poi_3dgs" else mode, "seed": int(seed), "export_layers": False}
-            if mode == "poi_3dgs":
-                scr["use_refined"] = False
-            if mode == "por":
-                scr["por_count"] = kept
-            run_cfg = deep_merge(cfg, {"scr": scr})
-            done = sub.root / "result.json"
-            if done.is_file():
-                results[name] = json.loads(done.read_text())
-            else:
-                print(f"[ablation] {name}", flush=True)
-                reporter = _PrintReporter(sub.root, name)
-                ctx = StageContext(sub, run_cfg, log=reporter.log, reporter=reporter)
-                train = train_stage.job(ctx)
-                summary = evaluate_stage.job(ctx)
-                results[name] = {"mode": mode, "seed": seed, "train": train, "eval": summary}
-                write_json_atomic(done, results[name])
-            if mode == "poi":
-                kept = results[name]["train"].get("poi_kept")
+    tasks = ablation_tasks(ws, cfg, modes, seeds)
+    done = (engine or LocalEngine()).run(tasks, root=ws.root / "ablation")
+    results = {t.name: done[t.name] for t in tasks if t.name != UPSTREAM and done[t.name] is not None}
     table = summarise(results)
     paired = paired_differences(results)
     write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table, "paired": paired})
@@ -96,6 +77,74 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2)) -> dict:
     (ws.root / "ablation" / "ablation.md").write_text(md)
     print(md)
     return table
+
+
+def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds) -> list[Task]:
+    """The upstream stages (capture, 3DGS, novel views, renders: once, shared), then per seed the
+    runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs."""
+    order = [m for m in ("base", "poi", "por", "poa", "poi_3dgs") if m in modes]
+    cpus, gpus = task_resources(cfg)
+    tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg), cpus=cpus, gpus=gpus, progress=str(ws.root))]
+    for seed in seeds:
+        for mode in order:
+            needs = (UPSTREAM,) + ((f"poi_s{seed}",) if mode == "por" and "poi" in order else ())
+            cpus, gpus = task_resources(_run_config(cfg, mode, seed, None))
+            tasks.append(Task(f"{mode}_s{seed}", run_one, (str(ws.root), cfg, mode, int(seed)), needs=needs,
+                              cpus=cpus, gpus=gpus, progress=str(ws.root / "ablation" / f"{mode}_s{seed}")))
+    return tasks
+
+
+def run_upstream(workspace, cfg: dict, needs=None) -> None:
+    """Task: the stages every run reads (skipped where current)."""
+    run_pipeline(workspace, cfg, ["capture", "gaussians", "sample", "render"])
+
+
+def _run_config(cfg: dict, mode: str, seed: int, kept) -> dict:
+    scr = {"mode": "poi" if mode == "poi_3dgs" else mode, "seed": int(seed), "export_layers": False}
+    if mode == "poi_3dgs":
+        scr["use_refined"] = False
+    if mode == "por":
+        scr["por_count"] = kept
+    return deep_merge(cfg, {"scr": scr})
+
+
+def run_one(workspace, cfg: dict, mode: str, seed: int, needs=None) -> dict | None:
+    """Task: one mode x seed run in ``ablation/<mode>_s<seed>/`` (train, evaluate), or its stored
+    result when that is for the same settings and views; None for poi_3dgs on unrefined views."""
+    ws = Workspace(workspace)
+    if mode == "poi_3dgs" and not refined_views(ws):  # refined renders exist: also PoI on the raw renders
+        return None
+    poi = (needs or {}).get(f"poi_s{seed}")
+    kept = poi["train"].get("poi_kept") if poi else None  # por keeps as many random pixels as poi
+    name = f"{mode}_s{seed}"
+    sub = _sub_workspace(ws, name)
+    run_cfg = _run_config(cfg, mode, seed, kept)
+    done = sub.root / "result.json"
+    key = run_key(ws, run_cfg)
+    stored = json.loads(done.read_text()) if done.is_file() else None
+    if stored is not None and stored.get("key") == key:
+        return stored
+    if stored is not None:
+        print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
+    print(f"[ablation] {name}", flush=True)
+    reporter = _PrintReporter(sub.root, name)
+    ctx = StageContext(sub, run_cfg, log=reporter.log, reporter=reporter)
+    reporter.status.start("train")
+    train = train_stage.job(ctx)
+    reporter.status.start("evaluate")
+    summary = evaluate_stage.job(ctx)
+    result = {"mode": mode, "seed": seed, "key": key, "train": train, "eval": summary}
+    write_json_atomic(done, result)
+    reporter.status.finish()
+    return result
+
+
+def run_key(ws: Workspace, run_cfg: dict) -> str:
+    """What one run's result depends on: its SCR and evaluation settings and the results of the
+    stages upstream of training (the capture and the rendered views). A stored result with another
+    key is stale and runs again."""
+    upstream = {s: ws.stage_entry(s).get("output_key") for s in ("capture", "render")}
+    return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
 
 
 def refined_views(ws: Workspace) -> bool:

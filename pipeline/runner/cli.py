@@ -36,6 +36,14 @@ def _common(p: argparse.ArgumentParser, workspace_required: bool = True) -> None
     p.add_argument("--small", action="store_true", help="reduced sizes (quick check, CI)")
 
 
+def _engine_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: here, one run after another (default); ray: each run a task on a Ray cluster")
+    p.add_argument("--address", default=None,
+                   help="--engine ray: the cluster (host:port of `ray start --head`; default auto: $RAY_ADDRESS or "
+                        "the cluster started on this machine)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ..stages import STAGE_NAMES
 
@@ -56,8 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenes", help="TOML/JSON file: [[scene]] entries with name, config and/or set = [...]")
     p.add_argument("--out", required=True, help="folder for the workspaces and the table")
     p.add_argument("--force", action="store_true")
+    _engine_options(p)
     p = sub.add_parser("ablation", help="SCR modes x seeds on one workspace (base, poa, por, poi)")
     _common(p)
+    _engine_options(p)
     p.add_argument("--modes", default="base,poa,por,poi,poi_3dgs",
                    help="poi_3dgs: PoI on the raw renders, when the novel views were refined")
     p.add_argument("--seeds", default="0,1,2")
@@ -116,8 +126,35 @@ def cmd_status(args) -> int:
     return 0
 
 
-def cmd_batch(args) -> int:
+def make_engine(args):
+    """The engine of ``--engine`` (:mod:`.engine`; Ray only when asked for, with a one-line error
+    when it is not installed)."""
+    from .engine import LocalEngine
+
+    if getattr(args, "engine", "local") != "ray":
+        return LocalEngine()
+    from .engine_ray import RayEngine
+
+    return RayEngine(address=args.address)
+
+
+def run_batch_scene(name: str, workspace: str, cfg: dict, force: bool = False, needs=None) -> dict:
+    """Task: one scene of a batch, every stage in its workspace; a failure is its row's status."""
     from ..stages import run_pipeline
+
+    print(f"=== scene {name}", flush=True)
+    t0 = time.perf_counter()
+    try:
+        run_pipeline(workspace, cfg, force=force)
+        status = "done"
+    except PoIError as exc:
+        status = f"failed: {exc}"
+    return {"scene": name, "workspace": str(workspace), "status": status,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def cmd_batch(args) -> int:
+    from .engine import Task, task_resources
     from .report import write_batch_table
 
     spec_path = Path(args.scenes)
@@ -131,42 +168,65 @@ def cmd_batch(args) -> int:
     if not scenes:
         raise PoIError(f"{spec_path}: no [[scene]] entries")
     out = Path(args.out)
+    names = [entry.get("name") for entry in scenes]
+    twice = sorted({str(n) for n in names if names.count(n) > 1})
+    if twice:  # one workspace per name: two scenes of one name would write into one folder
+        raise PoIError(f"{spec_path}: scene name(s) {', '.join(twice)} used twice; each scene needs its own name")
     configs = []  # every scene's config is checked before the first scene runs
     for entry in scenes:
         cfg_file = entry.get("config")
         if cfg_file and not Path(cfg_file).is_absolute():
             cfg_file = str(spec_path.parent / cfg_file)
         configs.append(build_config(cfg_file, entry.get("set", [])))
-    rows = []
+    tasks = []  # one task per scene: its upstream stages run once, in it
     for entry, cfg in zip(scenes, configs):
-        name = entry["name"]
-        print(f"=== scene {name}")
-        t0 = time.perf_counter()
-        try:
-            run_pipeline(out / name, cfg, force=args.force)
-            status = "done"
-        except PoIError as exc:
-            print(f"scene {name} failed: {exc}", file=sys.stderr)
-            status = f"failed: {exc}"
-        rows.append({"scene": name, "workspace": str(out / name), "status": status,
-                     "seconds": round(time.perf_counter() - t0, 1)})
+        cpus, gpus = task_resources(cfg)
+        ws = str(out / entry["name"])
+        tasks.append(Task(entry["name"], run_batch_scene, (entry["name"], ws, cfg, args.force), cpus=cpus, gpus=gpus,
+                          progress=ws))
+
+    def failed(name, row):
+        if row["status"] != "done":
+            print(f"scene {name} {row['status']}", file=sys.stderr, flush=True)
+
+    done = make_engine(args).run(tasks, root=out, on_result=failed)
+    rows = [done[t.name] for t in tasks]
     table = write_batch_table(out, rows)
     print(f"\nresults table: {table}")
     return 0 if all(r["status"] == "done" for r in rows) else 1
 
 
+def ray_driver_in_job_python(argv: list[str] | None = None) -> int:
+    """Under Blender, ``--engine ray`` runs the whole command (the Ray driver) in the job Python
+    (``$POI_PYTHON``, the .venv beside the project, ...): Blender's own process never imports ray."""
+    import os
+    import subprocess
+
+    from .job import find_job_python
+
+    try:
+        python = find_job_python(module="ray")
+    except PoIError as exc:
+        raise PoIError(f"--engine ray under Blender runs in the job Python, and none has ray: {exc}") from None
+    run_py = Path(__file__).resolve().parents[1] / "run.py"
+    print(f"[ray] Blender: the Ray driver runs in the job Python {python}", flush=True)
+    return subprocess.call([python, str(run_py), *script_args(argv)], env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(script_args(argv))
     try:
-        return _dispatch(args)
+        return _dispatch(args, argv)
     except PoIError as exc:  # ConfigError included: one line, no traceback
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         return 2
 
 
-def _dispatch(args) -> int:
+def _dispatch(args, argv=None) -> int:
     from ..stages import STAGE_NAMES, run_pipeline
 
+    if getattr(args, "engine", "local") == "ray" and "bpy" in sys.modules:  # under Blender
+        return ray_driver_in_job_python(argv)
     if args.command == "status":
         return cmd_status(args)
     if args.command == "batch":
@@ -183,13 +243,17 @@ def _dispatch(args) -> int:
         from .ablation import run_ablation
 
         cfg = config_from_args(args, use_workspace=True)
-        run_ablation(args.workspace, cfg, modes=args.modes.split(","), seeds=[int(s) for s in args.seeds.split(",")])
+        run_ablation(args.workspace, cfg, modes=args.modes.split(","), seeds=[int(s) for s in args.seeds.split(",")],
+                     engine=make_engine(args))
         return 0
     if args.command == "demo":
         ws = Path(args.workspace or "poi_demo")
         cfg = config_from_args(args, DEMO)
         t0 = time.perf_counter()
-        run_pipeline(ws, cfg, force=args.force)
+        from .compare import run_with_comparison
+        from .presets import DEMO_COMPARE
+
+        run_with_comparison(ws, cfg, DEMO_COMPARE, force=args.force)  # base beside the default mode
         print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
         print_outputs(ws)
         return 0

@@ -8,10 +8,26 @@ its next ``should_stop()`` check; a second SIGTERM ends the process.
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
 import traceback
 from pathlib import Path
+
+
+def _die_with_launcher() -> None:
+    """Under a Ray task (``POI_JOB_DIE_WITH_PARENT`` = the task's pid, set by
+    ``pipeline/runner/engine_ray.py``): end with the process that launched this job (Linux:
+    PR_SET_PDEATHSIG), so that a job never outlives a lost task nor runs beside its retry. Elsewhere
+    a job is detached on purpose (it survives Blender). Not passed on to this job's own children."""
+    launcher = os.environ.pop("POI_JOB_DIE_WITH_PARENT", "")
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    if str(os.getppid()) != launcher:  # the launcher was already gone
+        os._exit(1)
 
 
 def _job_module():
@@ -30,6 +46,7 @@ def main(argv=None) -> int:
     if len(argv) != 1:
         print("usage: job_worker.py WORKDIR", file=sys.stderr)
         return 2
+    _die_with_launcher()
     job = _job_module()
     workdir = Path(argv[0]).resolve()
     spec = job.read_json(workdir / job.JOB_FILE)

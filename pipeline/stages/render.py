@@ -20,12 +20,16 @@ from .base import Stage, StageContext, load_capture, load_novel_views, remove_or
 RENDER_KEY_ATTR = "poiRenderKey"
 
 
-def view_render_key(view: View, model_key: str | None, render_cfg: dict) -> str:
-    """What makes a view's render: its camera and pose, the model, the render settings."""
+def view_render_key(view: View, model_key: str | None, render_cfg: dict, references=None) -> str:
+    """What makes a view's render: its camera and pose, the model, the render settings (and the
+    names of its reference views where they depend on more than the view itself)."""
     cam = view.camera
-    return fingerprint("render", [cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy],
-                       np.round(np.asarray(view.R, float), 9).tolist(), np.round(np.asarray(view.t, float), 9).tolist(),
-                       model_key, render_cfg)
+    parts = ["render", [cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy],
+             np.round(np.asarray(view.R, float), 9).tolist(), np.round(np.asarray(view.t, float), 9).tolist(),
+             model_key, render_cfg]
+    if references is not None:
+        parts.append(list(references))
+    return fingerprint(*parts)
 
 
 def existing_key(path) -> str | None:
@@ -125,21 +129,43 @@ class ReferenceDepths:
         return depth
 
 
-def references_for(refiner, view, mapping, capture, depths: ReferenceDepths | None):
-    """The reference views the refiner asked for (``reference_count`` nearest mapping views):
-    photos at their own size with depth for geometry refiners, else resized to the novel view."""
-    from ..gaussians.train import load_image
+def reference_choice(refiner, views, mapping, pool: str = "nearest") -> dict[str, list[int]]:
+    """For each novel view (by name) the indices into ``mapping`` of the references the refiner
+    asked for (``reference_count``), nearest first. ``pool = "nearest"``: the k nearest of all
+    mapping views; ``"shared"``: the k nearest among the pool of views that are some novel view's
+    nearest, so that a geometry refiner renders at most one reference depth per novel view (each
+    view's own nearest is always among its references)."""
     from ..views.refine import k_nearest_reference_views
+
+    if not getattr(refiner, "uses_references", False) or not views:
+        return {}
+    if not mapping:
+        raise StageError(f"[render] the refiner {getattr(refiner, 'name', '')!r} takes its references from the "
+                         "mapping views, and the capture has none")
+    k = int(getattr(refiner, "reference_count", 1) or 1)
+    if pool == "nearest":
+        return {v.name: k_nearest_reference_views(v, mapping, k) for v in views}
+    if pool != "shared":
+        raise StageError(f"[render] render.reference_pool: expected nearest or shared, got {pool!r}")
+    members = sorted({k_nearest_reference_views(v, mapping, 1)[0] for v in views})
+    sub = [mapping[i] for i in members]
+    return {v.name: [members[j] for j in k_nearest_reference_views(v, sub, k)] for v in views}
+
+
+def references_for(refiner, view, mapping, capture, depths: ReferenceDepths | None, chosen=None):
+    """The reference views the refiner asked for (``chosen``: indices into ``mapping`` from
+    :func:`reference_choice`; default the ``reference_count`` nearest mapping views): photos at
+    their own size with depth for geometry refiners, else resized to the novel view."""
+    from ..gaussians.train import load_image
     from ..views.refiner_base import ReferenceView
 
     if not getattr(refiner, "uses_references", False):
         return []
-    if not mapping:
-        raise StageError(f"[render] the refiner {getattr(refiner, 'name', '')!r} takes its references from the "
-                         "mapping views, and the capture has none")
+    if chosen is None:
+        chosen = reference_choice(refiner, [view], mapping)[view.name]
     geometry = bool(getattr(refiner, "needs_geometry", False))
     refs = []
-    for i in k_nearest_reference_views(view, mapping, int(getattr(refiner, "reference_count", 1) or 1)):
+    for i in chosen:
         mv = mapping[i]
         size = None if geometry else (view.camera.width, view.camera.height)
         image = load_image(capture.image_path(mv), size, camera=mv.camera, camera_id=mv.camera_id)
@@ -161,7 +187,15 @@ def job(ctx: StageContext) -> dict:
     capture = load_capture(ws)
     views = load_novel_views(ws)
     model_key = ws.stage_entry("gaussians").get("output_key")
-    keys = {v.name: view_render_key(v, model_key, cfg["render"]) for v in views}
+    mapping = capture.views_of_kind("mapping")
+    pool = cfg["render"].get("reference_pool") or "shared"
+    refiner, chosen = None, {}
+    if pool == "shared":  # a view's references depend on the other views: they enter its key
+        refiner = _refiner(cfg)
+        chosen = reference_choice(refiner, views, mapping, pool)
+    keys = {v.name: view_render_key(v, model_key, cfg["render"],
+                                    [mapping[i].name for i in chosen[v.name]] if v.name in chosen else None)
+            for v in views}
     ws.exr_dir.mkdir(parents=True, exist_ok=True)
     removed = remove_orphans(ws.exr_dir, keys, ".exr")
     todo = [v for v in views if existing_key(ws.exr_dir / f"{v.name}.exr") != keys[v.name]]
@@ -169,9 +203,10 @@ def job(ctx: StageContext) -> dict:
         reporter.log(f"removed {len(removed)} EXRs of views no longer in novel/views.json")
     reporter.log(f"{len(todo)} of {len(views)} views to render ({len(views) - len(todo)} current)")
     model = read_ply(ws.gaussians_ply) if todo else None
-    refiner = _refiner(cfg) if todo else None
+    if refiner is None and todo:
+        refiner = _refiner(cfg)
+        chosen = reference_choice(refiner, todo, mapping, pool)
     geometry = bool(getattr(refiner, "needs_geometry", False))
-    mapping = capture.views_of_kind("mapping")
     backend = cfg["render"]["backend"]
     depths = ReferenceDepths(ws, capture, model, model_key, backend,
                              int(cfg["render"].get("reference_depth_scale", 1) or 1)) if geometry else None
@@ -188,7 +223,8 @@ def job(ctx: StageContext) -> dict:
         if refiner is not None:
             request = RefineRequest(image=rgb, camera=v.camera, R=v.R, t=v.t, alpha=alpha, depth=depth,
                                     median_depth=r["median_depth"].cpu().numpy().astype(np.float32) if geometry else None,
-                                    references=references_for(refiner, v, mapping, capture, depths), name=v.name)
+                                    references=references_for(refiner, v, mapping, capture, depths,
+                                                              chosen.get(v.name)), name=v.name)
             result = refine_view(refiner, request)
             refined = srgb_to_linear(result.image)
             extra = dict(result.layers or {})

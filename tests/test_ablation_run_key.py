@@ -1,0 +1,28 @@
+"""An ablation run's stored result is reused only for the same settings and the same views
+(pipeline.runner.ablation.run_key): a rerun with another SCR setting, or after the novel views were
+rendered again, trains again instead of reporting a stale figure."""
+from pipeline.runner.ablation import _run_config, run_key
+from pipeline.runner.workspace import Workspace
+
+
+def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir(parents=True, exist_ok=True)
+    ws.update_stage("capture", output_key="cap-1")
+    ws.update_stage("render", output_key="views-1")
+    cfg = {"scr": {"iterations": 6000, "hold_novel_until_gate": False}, "evaluate": {"ransac": "poselib"},
+           "report": {"anything": 1}}
+    key = run_key(ws, _run_config(cfg, "poi", 0, None))
+    assert run_key(ws, _run_config(cfg, "poi", 0, None)) == key  # same run: the stored result is reused
+    assert run_key(ws, _run_config({**cfg, "report": {"anything": 2}}, "poi", 0, None)) == key  # not read by a run
+    others = [
+        run_key(ws, _run_config(cfg, "poi", 1, None)),  # another seed
+        run_key(ws, _run_config(cfg, "poa", 0, None)),  # another mode
+        run_key(ws, _run_config(cfg, "poi_3dgs", 0, None)),  # poi on the raw renders
+        run_key(ws, _run_config({**cfg, "scr": {**cfg["scr"], "hold_novel_until_gate": True}}, "poi", 0, None)),
+        run_key(ws, _run_config({**cfg, "evaluate": {"ransac": "cv2"}}, "poi", 0, None)),
+    ]
+    assert len(set(others + [key])) == len(others) + 1
+    assert run_key(ws, _run_config(cfg, "por", 0, 100)) != run_key(ws, _run_config(cfg, "por", 0, 200))
+    ws.update_stage("render", output_key="views-2")  # the views were rendered again (e.g. another refiner)
+    assert run_key(ws, _run_config(cfg, "poi", 0, None)) != key
