@@ -152,9 +152,9 @@ def test_scr_defaults_and_loss_constants_come_from_the_schema():
     for key in bfields:
         assert getattr(buf, key[11:]) == SCHEMA[key].default, key
     c = config_mod.CONSTANTS
-    assert (loss.MIN_DEPTH, loss.MAX_DEPTH, loss.MAX_REPROJECTION, loss.PSEUDO_DEPTH) == (
-        c["scr.loss.min_depth"].value, c["scr.loss.max_depth"].value, c["scr.loss.max_reprojection"].value,
-        c["scr.loss.pseudo_depth"].value)
+    assert (loss.MIN_DEPTH, loss.MAX_DEPTH, loss.MAX_REPROJECTION) == (
+        c["scr.loss.min_depth"].value, c["scr.loss.max_depth"].value, c["scr.loss.max_reprojection"].value)
+    assert loss.PSEUDO_DEPTH == SCHEMA["scr.pseudo_depth"].default == scr.pseudo_depth == 10.0  # ACE's 10 m
     assert loss.circle_tau(0, 10) == scr.tau_start + scr.tau_end and loss.circle_tau(10, 10) == scr.tau_end
     assert loss.novel_weight(0, 10) == scr.w_max and loss.novel_weight(10, 10) == pytest.approx(scr.w_min)
     # the job's own settings are checked like a config

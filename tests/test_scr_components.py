@@ -165,6 +165,9 @@ def test_reprojection_error_and_ace_loss_values():
     w = torch.tensor([1.0, 0.5, 0.0])
     loss_w, _, _ = ace_loss(coords, pixels, K, R, t, tau=5.0, weights=w)
     assert float(loss_w) == pytest.approx(0.5 * 5 * math.tanh(2) / 3, rel=1e-5)
+    # scr.pseudo_depth: the invalid point is pulled to (0, 0, 2) instead, |-1 - 2| = 3
+    loss_2m, _, _ = ace_loss(coords, pixels, K, R, t, tau=5.0, pseudo_depth=2.0)
+    assert float(loss_2m) == pytest.approx((0.0 + 5 * math.tanh(10 / 5) + 3.0) / 3, rel=1e-5)
 
 
 def test_schedules():

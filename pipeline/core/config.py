@@ -152,6 +152,9 @@ SCHEMA: dict[str, Key] = {
                                "which the mapping median error is below tau_r", min=0, max=1, optional=True),
     "scr.gate_latest_fraction": Key(float, 0.8, "PoI gate: opens at this share of the run at the latest (and says "
                                     "so)", min=0, max=1, optional=True),
+    "scr.pseudo_depth": Key(float, 10.0, "ACE's loss pulls an invalid predicted point (behind the camera, nearer "
+                            "than 0.1 m, farther than 1000 m, or 1000 px off) to the point of its pixel's ray at "
+                            "this depth (m); ACE's 10 m suits rooms to buildings", gt=0, optional=True),
     "scr.hold_novel_until_gate": Key(bool, False, "poi: keep novel pixels out of training until the gate opens; "
                                      "false (the paper's way): train them from the start", optional=True),
     "scr.por_count": Key(int, None, "por: the number of random novel pixels to keep (required for por)", min=0,
@@ -199,8 +202,6 @@ CONSTANTS: dict[str, Constant] = {
     "scr.loss.max_depth": Constant(1000.0, "... or farther than this (m)"),
     "scr.loss.max_reprojection": Constant(1000.0, "... or reprojected farther than this (px); also the error "
                                           "stored for invalid predictions"),
-    "scr.loss.pseudo_depth": Constant(10.0, "invalid points are pulled to the point of their pixel's ray at this "
-                                      "depth (m)"),
 }
 
 # Old names: mapped to the new key with a one-line warning (printed once per key and process).

@@ -14,7 +14,7 @@ from ..core.config import CONSTANTS, SCHEMA
 MIN_DEPTH = CONSTANTS["scr.loss.min_depth"].value
 MAX_DEPTH = CONSTANTS["scr.loss.max_depth"].value
 MAX_REPROJECTION = CONSTANTS["scr.loss.max_reprojection"].value
-PSEUDO_DEPTH = CONSTANTS["scr.loss.pseudo_depth"].value
+PSEUDO_DEPTH = SCHEMA["scr.pseudo_depth"].default
 _TAU_START, _TAU_END = SCHEMA["scr.tau_start"].default, SCHEMA["scr.tau_end"].default
 _W_MAX, _W_MIN = SCHEMA["scr.w_max"].default, SCHEMA["scr.w_min"].default
 
@@ -48,14 +48,16 @@ def reprojection(coords: torch.Tensor, pixels: torch.Tensor, K: torch.Tensor, R:
     return cam, err, valid
 
 
-def ace_loss(coords, pixels, K, R, t, tau: float, weights: torch.Tensor | None = None):
-    """ACE's loss: ``tau tanh(e / tau)`` on valid points, L1 to the 10 m point of the pixel's ray on
-    invalid ones; weighted, summed and divided by the batch size. Returns ``(loss, error, valid)``."""
+def ace_loss(coords, pixels, K, R, t, tau: float, weights: torch.Tensor | None = None,
+             pseudo_depth: float = PSEUDO_DEPTH):
+    """ACE's loss: ``tau tanh(e / tau)`` on valid points, L1 to the point at ``pseudo_depth`` (ACE:
+    10 m) of the pixel's ray on invalid ones; weighted, summed and divided by the batch size.
+    Returns ``(loss, error, valid)``."""
     cam, err, valid = reprojection(coords, pixels, K, R, t)
     robust = tau * torch.tanh(err / tau)
     ray = torch.stack([(pixels[:, 0] - K[:, 0, 2]) / K[:, 0, 0], (pixels[:, 1] - K[:, 1, 2]) / K[:, 1, 1],
                        torch.ones_like(err)], dim=1)
-    pseudo = (cam - PSEUDO_DEPTH * ray).abs().sum(dim=1)
+    pseudo = (cam - float(pseudo_depth) * ray).abs().sum(dim=1)
     per_point = torch.where(valid, robust, pseudo)
     if weights is not None:
         per_point = per_point * weights

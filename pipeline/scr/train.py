@@ -63,6 +63,7 @@ class SCRConfig:
     # poi: True keeps novel pixels out of training until the gate opens (they are first judged by a
     # head trained on mapping pixels only); False, the paper's way, trains them from the start
     hold_novel_until_gate: bool = _d("hold_novel_until_gate")
+    pseudo_depth: float = _d("pseudo_depth")
     por_count: int | None = _d("por_count")
     seed: int = _d("seed")
     autocast: bool = _d("autocast")
@@ -237,7 +238,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         weights = torch.where(novel, torch.full_like(novel, w_novel, dtype=torch.float32),
                               torch.ones_like(novel, dtype=torch.float32))
         loss, err, valid = ace_loss(coords.float(), pixels[mine].to(device), K[fr].to(device), R[fr].to(device),
-                                    T[fr].to(device), circle_tau(it, N, cfg.tau_start, cfg.tau_end), weights)
+                                    T[fr].to(device), circle_tau(it, N, cfg.tau_start, cfg.tau_end), weights,
+                                    cfg.pseudo_depth)
         if observer is not None:
             observer(it, err.detach().float().cpu(), valid.cpu(), novel.cpu())
         opt.zero_grad(set_to_none=True)
