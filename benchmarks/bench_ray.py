@@ -26,6 +26,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "pipeline" / "run.py"
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
+from pipeline.runner.ablation import comparable  # noqa: E402
 
 
 def timed(cmd: list[str], env: dict, log: Path) -> float:
@@ -36,17 +38,6 @@ def timed(cmd: list[str], env: dict, log: Path) -> float:
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
     return seconds
-
-
-def without_timings(data: dict) -> dict:
-    data = json.loads(json.dumps(data))
-    for run in data["runs"].values():  # and the run key, which names the workspace's own stage outputs
-        run.pop("key", None)
-        run["train"].pop("seconds", None)
-        run["eval"].pop("mean_seconds", None)
-    for entry in data["table"].values():
-        entry.pop("train_s_mean", None)
-    return data
 
 
 def main() -> int:
@@ -97,7 +88,7 @@ def main() -> int:
                      "cluster": f"2 nodes x {args.cpus_per_node} CPU on loopback addresses"},
         "upstream_s": round(upstream, 1), "upstream_stage_s": stage_s,
         "local_ablation_s": round(local_s, 1), "ray_ablation_s": round(ray_s, 1),
-        "identical_table": without_timings(a) == without_timings(b),
+        "identical_table": comparable(a) == comparable(b),
         "local": a, "ray": b, "ray_summary": summary,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

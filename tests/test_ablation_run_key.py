@@ -1,7 +1,7 @@
 """An ablation run's stored result is reused only for the same settings and the same views
 (pipeline.runner.ablation.run_key): a rerun with another SCR setting, or after the novel views were
 rendered again, trains again instead of reporting a stale figure."""
-from pipeline.runner.ablation import _run_config, run_key
+from pipeline.runner.ablation import _run_config, comparable, run_key
 from pipeline.runner.workspace import Workspace
 
 
@@ -26,3 +26,22 @@ def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(
     assert run_key(ws, _run_config(cfg, "por", 0, 100)) != run_key(ws, _run_config(cfg, "por", 0, 200))
     ws.update_stage("render", output_key="views-2")  # the views were rendered again (e.g. another refiner)
     assert run_key(ws, _run_config(cfg, "poi", 0, None)) != key
+
+
+def test_comparable_drops_only_what_differs_between_two_runs_of_the_same_settings():
+    """What the Ray test and benchmark compare between engines: figures stay, timings and keys go."""
+    run = {"mode": "poi", "seed": 0, "key": "k-of-workspace-a",
+           "train": {"seconds": 212.4, "poi_fraction": 0.114, "poi_kept": 1234},
+           "eval": {"mean_seconds": 0.8, "median_translation_cm": 2.39, "median_rotation_deg": 0.81}}
+    data = {"runs": {"poi_s0": run}, "table": {"poi": {"t_cm_mean": 2.39, "train_s_mean": 212.4}}}
+    other = {"runs": {"poi_s0": {**run, "key": "k-of-workspace-b", "train": {**run["train"], "seconds": 98.0},
+                                 "eval": {**run["eval"], "mean_seconds": 0.3}}},
+             "table": {"poi": {"t_cm_mean": 2.39, "train_s_mean": 98.0}}}
+    assert comparable(data) == comparable(other)
+    assert data["runs"]["poi_s0"]["key"] == "k-of-workspace-a"  # the input is left as it was
+    kept = comparable(data)["runs"]["poi_s0"]
+    assert kept["train"] == {"poi_fraction": 0.114, "poi_kept": 1234}
+    assert kept["eval"] == {"median_translation_cm": 2.39, "median_rotation_deg": 0.81}
+    changed = {**other, "runs": {"poi_s0": {**other["runs"]["poi_s0"],
+                                            "eval": {**run["eval"], "median_translation_cm": 2.40}}}}
+    assert comparable(changed) != comparable(data)  # a figure that differs is seen

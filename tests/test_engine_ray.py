@@ -33,6 +33,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ray_cluster import HEAD_IP, NODE2_IP, NODE3_IP, RAY, LocalCluster  # noqa: E402
 
+from pipeline.runner.ablation import comparable  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "pipeline" / "run.py"
 
@@ -103,14 +105,7 @@ def rows(out: Path) -> dict:
 
 def figures(ablation_json: Path) -> dict:
     """ablation.json without timings (and run keys)."""
-    data = json.loads(ablation_json.read_text())
-    for run in data["runs"].values():  # and the run key, which names the workspace's own stage outputs
-        run.pop("key", None)
-        run["train"].pop("seconds", None)
-        run["eval"].pop("mean_seconds", None)
-    for entry in data["table"].values():
-        entry.pop("train_s_mean", None)
-    return data
+    return comparable(json.loads(ablation_json.read_text()))
 
 
 def attempts(records: Path, task: str) -> list[dict]:

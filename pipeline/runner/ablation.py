@@ -147,6 +147,20 @@ def run_key(ws: Workspace, run_cfg: dict) -> str:
     return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
 
 
+def comparable(data: dict) -> dict:
+    """An ablation.json without what differs between two runs of the same settings: the timings and
+    the run keys (a key names its own workspace's stage outputs). Two engines must agree on the rest
+    to the stored digit."""
+    data = json.loads(json.dumps(data))
+    for run in data["runs"].values():
+        run.pop("key", None)
+        run["train"].pop("seconds", None)
+        run["eval"].pop("mean_seconds", None)
+    for entry in data["table"].values():
+        entry.pop("train_s_mean", None)
+    return data
+
+
 def refined_views(ws: Workspace) -> bool:
     """Whether the novel-view EXRs carry a Refined layer (a refiner ran in the render stage)."""
     from ..io.exr import read_header
