@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     if a.scene in ("synthetic", "both"):
         work = Path(a.workdir or tempfile.mkdtemp(prefix="poi_bench_3dgs_"))
         cap = synthetic_capture(work / f"room_{a.max_side}", a.max_side, a.max_side * 3 // 4, a.mapping, 8, a.mapping_up)
-        from pipeline.stages.gaussians import registered_depths
+        from pipeline.core.depth import registered_depths
 
         mapping = cap.views_of_kind("mapping")
         depths = registered_depths(cap, mapping) if a.depth_weight > 0 else None

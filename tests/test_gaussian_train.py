@@ -421,7 +421,7 @@ def test_depth_supervision_improves_heldout_depth(tiny_room, tmp_path):
     truth than without (same run otherwise); ``registered_depths`` finds the maps and names a bad
     file."""
     from pipeline.core.errors import InputError
-    from pipeline.stages.gaussians import registered_depths
+    from pipeline.core.depth import registered_depths
     from pipeline.core.depth import load_depth
 
     mapping, queries = tiny_room.views_of_kind("mapping"), tiny_room.views_of_kind("query")

@@ -15,8 +15,8 @@ from pipeline.core.errors import InputError
 from pipeline.scr.poi_filter import PoIFilter
 from pipeline.scr.buffer import BufferConfig, ViewImage, augment, build_buffer
 from pipeline.scr.head import SCRHead, head_from_state, head_state
-from pipeline.scr.loss import ace_loss, circle_tau, novel_weight, reprojection
-from test_scr_synthetic import CAMERA, render, room_view
+from pipeline.scr.loss import ace_loss, circle_tau, depth_term, novel_weight, reprojection
+from test_scr_synthetic import CAMERA, intersect_room, render, room_view
 
 torch.set_num_threads(2)
 
@@ -168,6 +168,57 @@ def test_reprojection_error_and_ace_loss_values():
     # scr.pseudo_depth: the invalid point is pulled to (0, 0, 2) instead, |-1 - 2| = 3
     loss_2m, _, _ = ace_loss(coords, pixels, K, R, t, tau=5.0, pseudo_depth=2.0)
     assert float(loss_2m) == pytest.approx((0.0 + 5 * math.tanh(10 / 5) + 3.0) / 3, rel=1e-5)
+
+
+def test_depth_term_sees_the_error_along_the_ray_that_reprojection_cannot():
+    """scr.depth_weight: a point 0.5 m too far along its pixel's ray reprojects exactly (ACE's loss
+    is blind to it) but is 0.5 m * fx / z px off in the depth term; no depth (NaN) adds nothing and
+    keeps the gradient finite."""
+    K = torch.tensor([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]]).expand(3, 3, 3)
+    R, t = torch.eye(3).expand(3, 3, 3), torch.zeros(3, 3)
+    target = torch.tensor([[0.0, 0.0, 2.0], [0.2, 0.0, 2.0], [float("nan")] * 3])
+    coords = torch.tensor([[0.0, 0.0, 2.0], [0.25, 0.0, 2.5], [0.1, 0.0, 2.0]], requires_grad=True)
+    pixels = torch.tensor([[50.0, 40.0], [60.0, 40.0], [55.0, 40.0]])
+    _, err, _ = reprojection(coords, pixels, K, R, t)
+    assert float(err[1]) == pytest.approx(0.0, abs=1e-4)  # on the ray: reprojection is blind to it
+    term = depth_term(coords, target, K, R, t, tau=50.0)
+    d = math.sqrt(0.05 ** 2 + 0.5 ** 2)
+    assert float(term[0]) == pytest.approx(0.0, abs=1e-4)
+    assert float(term[1]) == pytest.approx(50 * math.tanh(d * 100 / 2.0 / 50), rel=1e-4)
+    assert float(term[2]) == 0.0
+    plain, _, _ = ace_loss(coords, pixels, K, R, t, tau=50.0)
+    with_depth, _, _ = ace_loss(coords, pixels, K, R, t, tau=50.0, target=target, depth_weight=2.0)
+    assert float(with_depth - plain) == pytest.approx(2.0 * float(term.sum()) / 3, rel=1e-4)
+    with_depth.backward()
+    assert torch.isfinite(coords.grad).all() and float(coords.grad[1].abs().sum()) > 0
+
+
+def test_buffer_depth_points_are_the_surface_seen_at_each_augmented_target_pixel(xfeat):
+    """Registered depth enters the buffer augmented with its image: each entry's depth point is
+    where the frame's (scaled, rotated) camera sees the room at the entry's target pixel; cells
+    on a depth step have none (NaN); without depth maps there are no targets."""
+    views = [room_view(0, 8), room_view(3, 8)]
+    renders = [render(v) for v in views]
+    mapping = [ViewImage(v, r[0]) for v, r in zip(views, renders)]
+    cfg = BufferConfig(image_height=CAMERA.height, samples_per_image=400, aug_rotation_deg=15.0, aug_scale=1.4)
+    buf = build_buffer(xfeat, mapping, [], cfg, seed=5, depths={v.name: r[1] for v, r in zip(views, renders)})
+    assert buf.target is not None and buf.target.shape == (len(buf), 3)
+    has = torch.isfinite(buf.target).all(1)
+    assert float(has.float().mean()) > 0.8  # none on the cells that straddle a room corner
+    fr = buf.frame[has].numpy()
+    K, R, T = buf.frame_K.numpy()[fr], buf.frame_R.numpy()[fr], buf.frame_t.numpy()[fr]
+    pix = buf.pixels[has].numpy().astype(np.float64)
+    rays_cam = np.stack([(pix[:, 0] - K[:, 0, 2]) / K[:, 0, 0], (pix[:, 1] - K[:, 1, 2]) / K[:, 1, 1],
+                         np.ones(len(pix))], 1)
+    dirs = np.einsum("nji,nj->ni", R, rays_cam)  # R^T d
+    centres = -np.einsum("nji,nj->ni", R, T)
+    truth = intersect_room(centres, dirs)[0]
+    off = np.linalg.norm(buf.target[has].numpy() - truth, axis=1)
+    assert np.median(off) < 0.01 and np.percentile(off, 95) < 0.05, (np.median(off), np.percentile(off, 95))
+    scales = {round(float(buf.frame_K[f, 0, 0]), 1) for f in range(len(buf.frame_K))}
+    assert len(scales) > 1  # the frames were augmented at different scales
+    plain = build_buffer(xfeat, mapping, [], cfg, seed=5)
+    assert plain.target is None and torch.equal(plain.pixels, buf.pixels)  # same cells either way
 
 
 def test_schedules():

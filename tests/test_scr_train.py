@@ -188,3 +188,35 @@ def test_distributed_two_cpu_processes_match_single_process(tiny_scene, tmp_path
     # Tolerance: 1 mm on predicted coordinates after 20 fp32 steps (only summation order differs).
     assert (a - b).abs().max() < 1e-3, float((a - b).abs().max())
     assert (a - results["single"].mean).abs().max() > 0.01  # the heads did train away from the mean
+
+
+def test_depth_term_teaches_the_depth_that_reprojection_leaves_open(tiny_scene):
+    """scr.depth_weight on a capture with registered depth (here the synthetic room's exact depth):
+    the head's mapping predictions end up much nearer their depth points than with ACE's loss
+    alone, at the same reprojection quality; without depth maps the setting says so and trains RGB only."""
+    from pipeline.scr.buffer import BufferConfig, build_buffer
+    from pipeline.scr.encoder import load_encoder
+
+    mapping, _ = tiny_scene
+    depths = {m.view.name: render(m.view)[1] for m in mapping}
+    cfg = dict(TINY, iterations=600, batch_size=1024, head_width=128, checkpoint_every=0)
+    buf = build_buffer(load_encoder("xfeat"), mapping, [], BufferConfig(**cfg["buffer"]), seed=0, depths=depths)
+    has = torch.isfinite(buf.target).all(1)
+    assert float(has.float().mean()) > 0.9
+
+    def distance_to_depth(depth_weight):
+        res = train_scr(dict(cfg, depth_weight=depth_weight), mapping, [], buffer=buf)
+        with torch.no_grad():
+            pred = res.head(buf.features[has].float())
+        final = res.history[-1]["median_error_px"]
+        return float((pred - buf.target[has]).norm(dim=1).median()), final
+
+    plain, plain_px = distance_to_depth(0.0)
+    with_depth, depth_px = distance_to_depth(1.0)
+    print(f"median distance to the depth point: ACE's loss {plain:.3f} m ({plain_px:.1f} px), "
+          f"with the depth term {with_depth:.3f} m ({depth_px:.1f} px)")
+    assert with_depth < 0.5 * plain and with_depth < 0.15
+    assert depth_px < 2 * plain_px + 2  # the rays are not given up for it
+    rep = Reporter("/nonexistent")
+    train_scr(dict(TINY, iterations=5, checkpoint_every=0, depth_weight=1.0), mapping, [], reporter=rep)
+    assert any("no mapping view has a registered depth map" in m for m in rep.messages)

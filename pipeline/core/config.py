@@ -155,6 +155,10 @@ SCHEMA: dict[str, Key] = {
     "scr.pseudo_depth": Key(float, 10.0, "ACE's loss pulls an invalid predicted point (behind the camera, nearer "
                             "than 0.1 m, farther than 1000 m, or 1000 px off) to the point of its pixel's ray at "
                             "this depth (m); ACE's 10 m suits rooms to buildings", gt=0, optional=True),
+    "scr.depth_weight": Key(float, 0.0, "weight of a 3D term on mapping pixels whose capture has registered depth "
+                            "(the demo room's exact depth): the distance of the predicted point to the depth's point, "
+                            "in px at that depth, robust like the reprojection term; 0 (ACE): RGB only", min=0,
+                            optional=True),
     "scr.hold_novel_until_gate": Key(bool, False, "poi: keep novel pixels out of training until the gate opens; "
                                      "false (the paper's way): train them from the start", optional=True),
     "scr.por_count": Key(int, None, "por: the number of random novel pixels to keep (required for por)", min=0,

@@ -81,3 +81,19 @@ def depth_path(image_dir, view_name: str) -> Path:
 
 def load_depth(capture: Capture, view: View) -> np.ndarray:
     return np.load(depth_path(capture.image_dir, view.name))
+
+
+def registered_depths(capture: Capture, views) -> dict:
+    """Depth maps registered to the images, by view name: the demo room's exact depth
+    (:func:`depth_path`, metric camera z). Other captures have none."""
+    from .errors import InputError
+
+    out = {}
+    for v in views:
+        path = depth_path(capture.image_dir, v.name)
+        if path.is_file():
+            try:
+                out[v.name] = np.load(path)
+            except (OSError, ValueError) as exc:
+                raise InputError(path, f"not a readable depth map ({exc})") from None
+    return out

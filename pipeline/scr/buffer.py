@@ -7,6 +7,9 @@ it is novel. Frames keep their (augmented) intrinsics and world-to-camera pose.
 * Mapping images: ACE's augmentation per pass (scale ``U[1/s, s]``, in-plane rotation
   ``U[-r, r]`` about the principal point with the pose rotated to match, brightness/contrast
   jitter), then ``samples_per_image`` cells drawn uniformly with replacement among valid cells.
+* Mapping images with a registered depth map (``depths``, the demo room's exact depth): each
+  entry also keeps its depth's world point (``target``; NaN where the cell's centre has no
+  depth or sits on a depth step), for the optional 3D term of the loss (``scr.depth_weight``).
 * Novel views (:class:`ViewImage` with ``view.kind == "novel"``): not augmented, so every entry
   maps back to ``(view, cell)``; cells whose mean accumulated opacity is below
   ``alpha_threshold`` are invalid from the start; each valid cell enters with Bernoulli
@@ -77,6 +80,7 @@ class FeatureBuffer:
     view_names: list = field(default_factory=list)
     novel_grids: dict = field(default_factory=dict)  # novel view index -> (h, w) of its feature grid
     mean: tuple = (0.0, 0.0, 0.0)
+    target: torch.Tensor | None = None  # (N, 3) float32 world point of the entry's depth, NaN: none
 
     def __len__(self) -> int:
         return int(self.features.shape[0])
@@ -153,19 +157,43 @@ def resolved_passes(cfg: BufferConfig, n_mapping: int) -> int:
     return int(min(cfg.max_passes, max(1, math.ceil(cfg.target_entries / per_pass))))
 
 
+# A cell's depth point is kept when its four central depths agree within this ratio (not on a step)
+DEPTH_STEP_RATIO = 1.02
+
+
+def cell_depth_points(depth: np.ndarray, rows, cols, camera: PinholeCamera, R, t) -> np.ndarray:
+    """World points ``(n, 3)`` at the centres of cells ``(rows, cols)`` (the entries' target pixels)
+    from ``depth`` (camera z of the image the cells are in): the mean of the four central depth
+    pixels, NaN where one is missing (0, NaN, inf) or they span a depth step."""
+    c = [depth[rows * STRIDE + dy, cols * STRIDE + dx] for dy in (STRIDE // 2 - 1, STRIDE // 2)
+         for dx in (STRIDE // 2 - 1, STRIDE // 2)]
+    z4 = np.stack(c, 1).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = np.all(np.isfinite(z4) & (z4 > 0), axis=1) & (z4.max(1) <= DEPTH_STEP_RATIO * z4.min(1))
+    z = np.where(ok, z4.mean(1), np.nan)
+    u, v = cols * STRIDE + STRIDE / 2.0, rows * STRIDE + STRIDE / 2.0
+    Xc = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], 1)
+    return ((Xc - np.asarray(t, np.float64)) @ np.asarray(R, np.float64)).astype(np.float32)
+
+
 def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None, seed: int = 0,
-                 image_root=None, device: str = "cpu", progress=None) -> FeatureBuffer:
+                 image_root=None, device: str = "cpu", progress=None, depths: dict | None = None) -> FeatureBuffer:
     """Encode mapping images (View with a file, or ViewImage) and novel views (ViewImage) into a buffer.
 
-    ``progress(done, total)`` is called after each image.
+    ``depths``: registered depth maps (camera z, the image's size) by mapping view name; their
+    entries get a ``target`` point (augmented like the image). ``progress(done, total)`` is called
+    after each image.
     """
+    import cv2
+
     cfg = config or BufferConfig()
     mapping, novel = list(mapping), list(novel)
     if not mapping:
         raise InputError("mapping views", "no mapping views given")
     rng = np.random.default_rng(seed)
     mean = mean_camera_centre([m.view if isinstance(m, ViewImage) else m for m in mapping])
-    feats, pix, frame, novel_flag, cells = [], [], [], [], []
+    depths = dict(depths or {})
+    feats, pix, frame, novel_flag, cells, targets = [], [], [], [], [], []
     fK, fR, ft, fview, fnovel, names, grids = [], [], [], [], [], [], {}
     passes = resolved_passes(cfg, len(mapping))
     total = len(mapping) * passes + len(novel)
@@ -188,6 +216,14 @@ def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None,
             scale = math.exp(rng.uniform(-math.log(cfg.aug_scale), math.log(cfg.aug_scale))) if cfg.aug_scale > 1 else 1.0
             angle = rng.uniform(-cfg.aug_rotation_deg, cfg.aug_rotation_deg) if cfg.aug_rotation_deg else 0.0
             g, mask, acam, aR, at = augment(gray, cam, view.R, view.t, cfg.image_height, scale, angle, valid)
+            adepth = None
+            if view.name in depths:
+                d = np.asarray(depths[view.name], np.float32)
+                if d.ndim != 2:
+                    raise InputError(view.name, f"depth map of shape {d.shape}: expected (H, W)")
+                d = cv2.resize(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), (gray.shape[1], gray.shape[0]),
+                               interpolation=cv2.INTER_NEAREST)
+                adepth = augment(gray, cam, view.R, view.t, cfg.image_height, scale, angle, d)[1]  # nearest, 0 outside
             b = rng.uniform(1 - cfg.aug_brightness, 1 + cfg.aug_brightness)
             c = rng.uniform(1 - cfg.aug_contrast, 1 + cfg.aug_contrast)
             g = g * b
@@ -200,6 +236,8 @@ def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None,
             pick = rng.integers(0, len(rows), cfg.samples_per_image)
             r, cl = rows[pick], cols[pick]
             fi = add_frame(acam, aR, at, vi, False)
+            targets.append(cell_depth_points(adepth, r, cl, acam, aR, at) if adepth is not None
+                           else np.full((len(r), 3), np.nan, np.float32))
             feats.append(f[:, r, cl].T.half().cpu())
             pix.append(np.stack([cl * STRIDE + STRIDE / 2.0, r * STRIDE + STRIDE / 2.0], 1))
             frame.append(np.full(len(r), fi)), novel_flag.append(np.zeros(len(r), bool))
@@ -218,14 +256,13 @@ def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None,
         alpha = np.ones(np.asarray(item.rgb).shape[:2], np.float32) if item.valid is None else np.asarray(item.valid, np.float32)
         if alpha.shape != np.asarray(item.rgb).shape[:2]:
             raise InputError(view.name, f"alpha {alpha.shape} differs from image {np.asarray(item.rgb).shape[:2]}")
-        import cv2
-
         alpha = cv2.resize(alpha, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_AREA)
         f = encode(encoder, gray, device, cfg.autocast, source=view.name)
         ok = cell_validity(alpha, cfg.alpha_threshold) & (rng.random(f.shape[1:]) < cfg.novel_keep_probability)
         grids[vi] = tuple(f.shape[1:])
         rows, cols = np.nonzero(ok)
         fi = add_frame(cam, view.R, view.t, vi, True)
+        targets.append(np.full((len(rows), 3), np.nan, np.float32))
         feats.append(f[:, rows, cols].T.half().cpu())
         pix.append(np.stack([cols * STRIDE + STRIDE / 2.0, rows * STRIDE + STRIDE / 2.0], 1))
         frame.append(np.full(len(rows), fi)), novel_flag.append(np.ones(len(rows), bool))
@@ -248,4 +285,5 @@ def build_buffer(encoder, mapping, novel=(), config: BufferConfig | None = None,
         frame_view=torch.tensor(fview, dtype=torch.int64),
         frame_novel=torch.tensor(fnovel, dtype=torch.bool),
         view_names=names, novel_grids=grids, mean=tuple(float(x) for x in mean),
+        target=torch.from_numpy(np.concatenate(targets)) if depths else None,
     )

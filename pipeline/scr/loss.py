@@ -48,10 +48,24 @@ def reprojection(coords: torch.Tensor, pixels: torch.Tensor, K: torch.Tensor, R:
     return cam, err, valid
 
 
+def depth_term(coords, target, K, R, t, tau: float) -> torch.Tensor:
+    """Per point: ``tau tanh(e / tau)`` of ``e``, the distance (m) of the predicted point to its depth
+    point ``target`` expressed in px at that depth (``e = |X - X_d| fx / z_d``), so that it weighs
+    like a reprojection error and also sees errors along the ray, which reprojection cannot.
+    0 where ``target`` is NaN (no depth). ``target (N, 3)`` world."""
+    has = torch.isfinite(target).all(dim=1)
+    tgt = torch.where(has[:, None], target, coords.detach())
+    z = (torch.einsum("nij,nj->ni", R, tgt) + t)[:, 2].clamp(min=MIN_DEPTH)
+    dist = torch.sqrt(((coords - tgt) ** 2).sum(dim=1) + 1e-12)
+    e = dist * K[:, 0, 0] / z
+    return torch.where(has, tau * torch.tanh(e / tau), torch.zeros_like(e))
+
+
 def ace_loss(coords, pixels, K, R, t, tau: float, weights: torch.Tensor | None = None,
-             pseudo_depth: float = PSEUDO_DEPTH):
+             pseudo_depth: float = PSEUDO_DEPTH, target: torch.Tensor | None = None, depth_weight: float = 0.0):
     """ACE's loss: ``tau tanh(e / tau)`` on valid points, L1 to the point at ``pseudo_depth`` (ACE:
-    10 m) of the pixel's ray on invalid ones; weighted, summed and divided by the batch size.
+    10 m) of the pixel's ray on invalid ones; plus ``depth_weight`` times :func:`depth_term` where
+    ``target`` has a depth point; weighted, summed and divided by the batch size.
     Returns ``(loss, error, valid)``."""
     cam, err, valid = reprojection(coords, pixels, K, R, t)
     robust = tau * torch.tanh(err / tau)
@@ -59,6 +73,8 @@ def ace_loss(coords, pixels, K, R, t, tau: float, weights: torch.Tensor | None =
                        torch.ones_like(err)], dim=1)
     pseudo = (cam - float(pseudo_depth) * ray).abs().sum(dim=1)
     per_point = torch.where(valid, robust, pseudo)
+    if target is not None and depth_weight > 0:
+        per_point = per_point + float(depth_weight) * depth_term(coords, target, K, R, t, tau)
     if weights is not None:
         per_point = per_point * weights
     return per_point.sum() / max(len(per_point), 1), err.detach(), valid.detach()

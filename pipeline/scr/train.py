@@ -64,6 +64,9 @@ class SCRConfig:
     # head trained on mapping pixels only); False, the paper's way, trains them from the start
     hold_novel_until_gate: bool = _d("hold_novel_until_gate")
     pseudo_depth: float = _d("pseudo_depth")
+    # > 0: mapping pixels with a registered depth map (capture/images/depth/<view>.npy) also learn
+    # their depth's 3D point (loss.depth_term); ACE itself is RGB only (0)
+    depth_weight: float = _d("depth_weight")
     por_count: int | None = _d("por_count")
     seed: int = _d("seed")
     autocast: bool = _d("autocast")
@@ -128,6 +131,8 @@ def _config_key(cfg: SCRConfig, names) -> str:
     d = cfg.to_dict()
     for k in ("checkpoint_every", "report_every", "threads"):
         d.pop(k)
+    if not d.get("depth_weight"):
+        d.pop("depth_weight", None)  # the RGB-only runs keep the buffers and checkpoints they had
     return hashlib.sha256(json.dumps([d, list(names)], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -142,12 +147,13 @@ def _dist():
 
 
 def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
-              encoder=None, buffer: FeatureBuffer | None = None, observer=None) -> SCRResult:
+              encoder=None, buffer: FeatureBuffer | None = None, observer=None, depths: dict | None = None) -> SCRResult:
     """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
     novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
     kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
     is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
-    measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py)."""
+    measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py).
+    ``depths``: registered depth maps of mapping views by name, read when ``depth_weight > 0``."""
     cfg = config if isinstance(config, SCRConfig) else SCRConfig.from_dict(config)
     reporter = reporter or _NullReporter()
     workdir = Path(workdir) if workdir is not None else (Path(reporter.workdir) if getattr(reporter, "workdir", None) else None)
@@ -175,11 +181,16 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         bar = tqdm(total=len(mapping_views) * resolved_passes(cfg.buffer, len(mapping_views)) + len(novel_views), desc="encoding",
                    disable=rank != 0, leave=False)
         buffer = build_buffer(encoder, mapping_views, novel_views, cfg.buffer, seed=cfg.seed, image_root=image_root,
-                              device=cfg.device, progress=lambda d, t: bar.update(1))
+                              device=cfg.device, progress=lambda d, t: bar.update(1),
+                              depths=depths if cfg.depth_weight > 0 else None)
         bar.close()
         if buffer_path is not None and rank == 0:
             torch_save_atomic(buffer.state(), buffer_path)
-        reporter.log(f"feature buffer: {len(buffer)} entries ({int(buffer.is_novel.sum())} novel)")
+        reporter.log(f"feature buffer: {len(buffer)} entries ({int(buffer.is_novel.sum())} novel)"
+                     + (f", {int(torch.isfinite(buffer.target[:, 0]).sum())} with a depth point"
+                        if buffer.target is not None else ""))
+    if cfg.depth_weight > 0 and buffer.target is None:
+        reporter.log("scr.depth_weight is set but no mapping view has a registered depth map: RGB only")
 
     earliest = int(cfg.warmup_fraction * cfg.iterations)
     latest = max(earliest, int(cfg.gate_latest_fraction * cfg.iterations))
@@ -213,6 +224,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
                                ckpt_path)
 
     feats, pixels, frames = buffer.features, buffer.pixels, buffer.frame
+    targets = buffer.target if cfg.depth_weight > 0 else None
     K, R, T = buffer.frame_K, buffer.frame_R, buffer.frame_t
     share = cfg.batch_size // world
     dev_type = "cuda" if device.type == "cuda" else "cpu"
@@ -239,7 +251,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
                               torch.ones_like(novel, dtype=torch.float32))
         loss, err, valid = ace_loss(coords.float(), pixels[mine].to(device), K[fr].to(device), R[fr].to(device),
                                     T[fr].to(device), circle_tau(it, N, cfg.tau_start, cfg.tau_end), weights,
-                                    cfg.pseudo_depth)
+                                    cfg.pseudo_depth, None if targets is None else targets[mine].to(device),
+                                    cfg.depth_weight)
         if observer is not None:
             observer(it, err.detach().float().cpu(), valid.cpu(), novel.cpu())
         opt.zero_grad(set_to_none=True)

@@ -7,28 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
-from ..core.capture import Capture
-from ..core.errors import InputError
+from ..core.depth import registered_depths
 from ..runner.workspace import fingerprint
 from .base import Stage, StageContext, load_capture, run_in_job
-
-
-def registered_depths(capture: Capture, views) -> dict:
-    """Depth maps registered to the images, by view name: the demo room's exact depth
-    (:func:`pipeline.core.depth.depth_path`, metric camera z). Other captures have none."""
-    from ..core.depth import depth_path
-
-    out = {}
-    for v in views:
-        path = depth_path(capture.image_dir, v.name)
-        if path.is_file():
-            try:
-                out[v.name] = np.load(path)
-            except (OSError, ValueError) as exc:
-                raise InputError(path, f"not a readable depth map ({exc})") from None
-    return out
 
 
 def job(ctx: StageContext) -> dict:

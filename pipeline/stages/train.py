@@ -13,6 +13,7 @@ from ..core.camera import resize_nearest
 from ..core.capture import Capture
 from ..core.color import linear_to_srgb
 from ..core.config import DEFAULTS
+from ..core.depth import registered_depths
 from ..core.errors import StageError
 from ..runner.workspace import Workspace, write_json_atomic
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
@@ -101,7 +102,9 @@ def job(ctx: StageContext) -> dict:
     sc.setdefault("checkpoint_every", max(50, int(sc.get("iterations", DEFAULTS["scr"]["iterations"])) // 10))
     use_refined = bool(cfg["scr"].get("use_refined", True))
     novel = novel_view_images(ws, use_refined) if sc.get("mode", "poi") != "base" else []
-    result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=ctx.reporter, image_root=capture.image_dir)
+    depths = registered_depths(capture, mapping) if float(sc.get("depth_weight") or 0) > 0 else None
+    result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=ctx.reporter, image_root=capture.image_dir,
+                       depths=depths)
     if result.status == "cancelled":
         return {"status": "cancelled"}
     torch_save_atomic(head_state(result.head), ws.scr_dir / "head.pt")
