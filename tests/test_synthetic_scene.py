@@ -54,9 +54,17 @@ def test_depth_is_consistent_across_views(small_capture):
     dz = np.abs(db[py, px] - zb[inside]) / zb[inside]
     visible = dz < 0.02
     assert visible.mean() > 0.8
-    # colours agree where the point is visible in both (nearest pixel; textures are smooth-ish)
-    diff = np.abs(ia.reshape(-1, 3)[inside][visible] - ib[py[visible], px[visible]]).mean(axis=1)
-    assert np.median(diff) < 12.0
+    # colours agree where the point is visible in both (b sampled bilinearly at the exact projection;
+    # the walls are photographs, so a projection 2 px off disagrees clearly more)
+    def sampled(shift):
+        mx = (uv[inside, 0][visible] - 0.5 + shift).astype(np.float32)[None]
+        my = (uv[inside, 1][visible] - 0.5).astype(np.float32)[None]
+        return cv2.remap(ib.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+
+    diff = np.abs(ia.reshape(-1, 3)[inside][visible] - sampled(0.0)).mean(axis=1)
+    off = np.abs(ia.reshape(-1, 3)[inside][visible] - sampled(2.0)).mean(axis=1)
+    print(f"colour difference: {np.median(diff):.1f} at the projection, {np.median(off):.1f} 2 px beside it")
+    assert np.median(diff) < 15.0 and np.median(diff) < 0.7 * np.median(off)  # measured 11.7 and 22.5
 
 
 def test_depth_matches_analytic_wall_distance(small_capture):
@@ -158,6 +166,44 @@ def test_photo_textures_come_from_the_installed_blenders_hdris(fresh_bpy):
         assert grey.std() > 0.1, name
         assert np.median(np.abs(np.diff(grey, axis=1))) > 0.004, name
         assert img.packed_file is not None  # a scene saved from the room keeps its photographs
+
+
+def test_room_surfaces_are_mosaics_of_distinct_native_resolution_views(fresh_bpy):
+    """Walls, floor and ceiling carry mosaics of 60-degree views at the HDRIs' native detail: each
+    tile of the texture is exactly its flat view, at least as many texture pixels per degree as the
+    1K HDRI has (1024 / 360), and no two tiles show the same part of one photograph (an SCR head
+    cannot tell two places with the same picture apart)."""
+    import math
+
+    from pipeline.blender.demo_room import PHOTO_CROPS
+    from pipeline.blender.photo_textures import PhotoMosaic, PhotoSource
+
+    mosaics = {n: c for n, c in PHOTO_CROPS.items() if isinstance(c, PhotoMosaic)}
+    assert {"PoI Photo Wall North", "PoI Photo Wall South", "PoI Photo Wall East", "PoI Photo Wall West",
+            "PoI Photo Floor", "PoI Photo Ceiling"} <= set(mosaics)
+    source = PhotoSource()
+    north = mosaics["PoI Photo Wall North"]
+    tex = source.texture(north)
+    assert tex.shape == (north.height, north.width, 3) and north.cols * north.rows == len(north.tiles)
+    for k in (0, len(north.tiles) - 1):  # first and last tile, row by row from the top left
+        r, c = divmod(k, north.cols)
+        np.testing.assert_array_equal(tex[r * north.tile:(r + 1) * north.tile, c * north.tile:(c + 1) * north.tile],
+                                      source.texture(north.tiles[k]))
+
+    def direction(t):
+        lon, p = (t.u - 0.5) * 2 * math.pi, math.radians(t.pitch_deg)
+        return np.array([math.cos(p) * math.cos(lon), math.cos(p) * math.sin(lon), math.sin(p)])
+
+    tiles = [t for m in mosaics.values() for t in m.tiles]
+    for t in tiles:
+        assert t.width / t.hfov_deg >= 1024 / 360 - 0.05, t  # no upsampling of the 1K HDRI
+    for i, a in enumerate(tiles):
+        for b in tiles[i + 1:]:
+            if a.hdri == b.hdri:
+                angle = math.degrees(math.acos(np.clip(direction(a) @ direction(b), -1, 1)))
+                assert angle >= 50.0, (a, b, angle)  # 60-degree views: at most a thin shared strip
+    with pytest.raises(ValueError):
+        PhotoMosaic(north.tiles[:5], 4, 3, north.tile)
 
 
 def test_missing_hdris_give_a_clear_error(fresh_bpy, tmp_path):

@@ -26,7 +26,9 @@ def psnr(a, b):
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
-    """The demo room: 24 mapping and 4 query views at 160 x 120, photos as float 0..1, exact depth."""
+    """The demo room: 24 mapping and 4 query views at 160 x 120, photos as float 0..1, exact depth.
+    32 samples per pixel: the walls' photographs hold ~3 texels per pixel at this size, and with 4
+    samples each view would alias them differently (26-30 dB for a warp that is geometrically exact)."""
     pytest.importorskip("bpy")
     import cv2
 
@@ -34,7 +36,7 @@ def room(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("warp_room")
     cap = render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=24, n_query=4, width=160, height=120,
-                                                               samples=4))
+                                                               samples=32))
     images = {v.name: cv2.imread(str(out / v.image_path))[..., ::-1].astype(np.float32) / 255.0 for v in cap.views}
     depths = {v.name: load_depth(cap, v) for v in cap.views}
     mapping = cap.views_of_kind("mapping")

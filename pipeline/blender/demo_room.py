@@ -29,7 +29,7 @@ from ..core.camera import PinholeCamera, blender_matrix_from_pose, blender_param
 from ..core.capture import Capture, View, read_capture_json, write_capture_json  # noqa: F401 (re-exported)
 from ..core.color import linear_to_srgb
 from ..core.depth import depth_path, sparse_points_from_depth
-from .photo_textures import PhotoCrop, PhotoSource, fill_image
+from .photo_textures import PhotoCrop, PhotoMosaic, PhotoSource, fill_image, tiles_of
 
 ROOM_COLLECTION = "PoI Demo Room"
 ROOM_SIZE = (4.0, 3.0, 2.5)
@@ -60,20 +60,38 @@ class SyntheticCaptureConfig:
 
 # ------------------------------------------------------------------------------------- scene build
 
-# Every surface's photograph: a flat view cut from one of Blender's own studio-light HDRIs
-# (photo_textures.py; CC0, Poly Haven). Sizes follow the surfaces' proportions (about 100-130 px
-# per metre on the walls: the capture's 320 px views see ~140 px per metre at 1.5 m).
+# Every surface's photograph: flat views cut from Blender's own studio-light HDRIs
+# (photo_textures.py; CC0, Poly Haven). The walls, floor and ceiling are mosaics of 60-degree views
+# at the HDRIs' native detail (176 px tiles; on a wall 220 px per metre across, 141 up, about what
+# the capture's 320 px views resolve at 1.5 m, ~140 px/m). One upsampled view per wall, as before,
+# held ~70 px/m of real detail, and SCR's errors followed it: 7-14 cm on the blurrier walls, 3-5 cm
+# on the sharper ones, metres on the floor. Each wall: one HDRI's six headings at the horizon and
+# four looking down (pitch -52: far enough apart there too); no two tiles show the same part of a
+# photograph (tests/test_synthetic_scene.py).
+_T, _F = 176, 60.0  # mosaic tile (px) and its field of view (deg)
+_SIX, _FOUR, _THREE = [k / 6 for k in range(6)], [k / 4 for k in range(4)], [k / 3 for k in range(3)]
+
+
+def _band(hdri, pitch, us):
+    return tiles_of(hdri, pitch, us, _F, _T)
+
+
+def _wall(hdri, below=None):
+    return PhotoMosaic(_band(hdri, 0.0, _SIX) + _band(below or hdri, -52.0, _FOUR), 5, 2, _T)
+
+
 PHOTO_CROPS = {
-    "PoI Photo Floor": PhotoCrop("sunset.exr", 0.25, -55.0, 90.0, 512, 384),
-    "PoI Photo Ceiling": PhotoCrop("forest.exr", 0.30, 45.0, 90.0, 512, 384),
-    "PoI Photo Wall North": PhotoCrop("interior.exr", 0.30, -5.0, 100.0, 512, 320),
-    "PoI Photo Wall South": PhotoCrop("courtyard.exr", 0.62, 0.0, 100.0, 512, 320),
-    "PoI Photo Wall East": PhotoCrop("forest.exr", 0.55, 0.0, 90.0, 384, 320),
-    "PoI Photo Wall West": PhotoCrop("city.exr", 0.30, 5.0, 90.0, 384, 320),
+    "PoI Photo Floor": PhotoMosaic(_band("sunset.exr", 0.0, (0.0, 1 / 6, 5 / 6)) + _band("sunrise.exr", -52.0, _THREE)
+                                   + _band("night.exr", -52.0, _THREE), 3, 3, _T),
+    "PoI Photo Ceiling": PhotoMosaic(_band("studio.exr", 50.0, (0.125, 0.375, 0.625, 0.875)), 2, 2, _T),
+    "PoI Photo Wall North": _wall("interior.exr"),
+    "PoI Photo Wall South": _wall("courtyard.exr"),
+    "PoI Photo Wall East": _wall("forest.exr"),
+    "PoI Photo Wall West": _wall("city.exr", below="sunset.exr"),
     "PoI Photo Box A": PhotoCrop("sunrise.exr", 0.30, -10.0, 100.0, 384, 256),
-    "PoI Photo Box B": PhotoCrop("interior.exr", 0.85, -15.0, 100.0, 384, 256),
-    "PoI Photo Pillar": PhotoCrop("sunset.exr", 0.90, 0.0, 60.0, 384, 256),
-    "PoI Photo Shelf": PhotoCrop("courtyard.exr", 0.20, -10.0, 90.0, 384, 256),
+    "PoI Photo Box B": PhotoCrop("studio.exr", 0.0, 0.0, 100.0, 384, 256),
+    "PoI Photo Pillar": PhotoCrop("studio.exr", 0.5, -10.0, 60.0, 384, 256),
+    "PoI Photo Shelf": PhotoCrop("studio.exr", 0.25, 10.0, 90.0, 384, 256),
     "PoI Photo Rods": PhotoCrop("sunrise.exr", 0.70, 0.0, 60.0, 256, 256),
     "PoI Photo Gloss": PhotoCrop("night.exr", 0.50, 0.0, 80.0, 256, 192),
 }

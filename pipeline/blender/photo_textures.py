@@ -43,6 +43,36 @@ class PhotoCrop:
     height: int
 
 
+@dataclass(frozen=True)
+class PhotoMosaic:
+    """A texture made of ``cols x rows`` flat views (``tiles``, row by row from the top left, each
+    ``tile`` px square): a large surface gets the HDRIs' native detail (about 170 px per 60 degrees
+    of a 1K HDRI) instead of one upsampled view."""
+
+    tiles: tuple
+    cols: int
+    rows: int
+    tile: int
+
+    def __post_init__(self):
+        if len(self.tiles) != self.cols * self.rows:
+            raise ValueError(f"a {self.cols} x {self.rows} mosaic needs {self.cols * self.rows} tiles, "
+                             f"not {len(self.tiles)}")
+
+    @property
+    def width(self) -> int:
+        return self.cols * self.tile
+
+    @property
+    def height(self) -> int:
+        return self.rows * self.tile
+
+
+def tiles_of(hdri: str, pitch_deg: float, us, hfov_deg: float, tile: int) -> tuple:
+    """Square flat views of one HDRI at the headings ``us`` (0..1) and one pitch."""
+    return tuple(PhotoCrop(hdri, float(u), float(pitch_deg), float(hfov_deg), tile, tile) for u in us)
+
+
 def datafiles_candidates(datafiles: str | os.PathLike | None = None) -> list[Path]:
     """The folders where the running Blender keeps its studio-light HDRIs (``datafiles``: a
     datafiles folder to use instead of the running Blender's)."""
@@ -153,8 +183,13 @@ class PhotoSource:
     def files(self) -> list[Path]:
         return [self.folder / n for n in HDRI_FILES]
 
-    def texture(self, crop: PhotoCrop) -> np.ndarray:
-        """The 8-bit sRGB texture ``(height, width, 3)`` of ``crop``, top row first."""
+    def texture(self, crop) -> np.ndarray:
+        """The 8-bit sRGB texture ``(height, width, 3)`` of ``crop`` (a PhotoCrop, or a PhotoMosaic
+        of them, each tile tone-mapped on its own), top row first."""
+        if isinstance(crop, PhotoMosaic):
+            tiles = [self.texture(t) for t in crop.tiles]
+            return np.concatenate([np.concatenate(tiles[r * crop.cols:(r + 1) * crop.cols], axis=1)
+                                   for r in range(crop.rows)], axis=0)
         if crop.hdri not in self._cache:
             if crop.hdri not in HDRI_FILES:
                 raise InputError(crop.hdri, f"not one of Blender's studio-light HDRIs ({', '.join(HDRI_FILES)})")

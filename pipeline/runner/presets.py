@@ -4,7 +4,14 @@
 # the former procedural one (mapping median 2.5 px after 3000 iterations, base mode), and the demo
 # trains SCR twice (the default mode and base beside it): 3000 iterations each; a 20k cap on the
 # Gaussians keeps the 3DGS stage's time (the photographs densify the model to any cap quickly).
-DEMO = {"scene": {"source": "demo"}, "scr": {"iterations": 3000}, "gaussians": {"max_gaussians": 20000}}
+# Measured on seed 0 (README, "The demo room"): the room's exact depth as SCR's 3D term
+# (scr.depth_weight; without it the heads' points lay 0.2-3.6 m too far along their rays), 96 novel
+# views refined by the warp (the photos' pixels where the exact reference depth agrees) and PoI
+# judging them before they train (hold_novel_until_gate): poi 5.13 cm against base 6.52 cm; with 24
+# raw novel views and RGB only it was poi 9.68 against base 8.67 cm.
+DEMO = {"scene": {"source": "demo"}, "gaussians": {"max_gaussians": 20000}, "novel": {"count": 96},
+        "render": {"refiner": "warp"},
+        "scr": {"iterations": 3000, "depth_weight": 1.0, "hold_novel_until_gate": True}}
 # Reduced sizes for CI and quick looks (--small): they exercise every stage, not the accuracy (at
 # 96 x 72 SCR has 12 x 9 feature cells per image: the queries are metres off; 160 x 120 with 24
 # mapping views and 1000 SCR iterations, ten times the CI time, was still 1.7 m off). They override
@@ -13,7 +20,9 @@ SMALL_DEMO = {
     "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
     "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 20000},
     "novel": {"count": 8},
-    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}},
+    "render": {"refiner": "warp"},
+    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}, "depth_weight": 1.0,
+            "hold_novel_until_gate": True},
 }
 # The SCR modes the demo trains and evaluates beside the default mode, on the same capture and
 # novel views (compare/<mode>/); the report puts them side by side.

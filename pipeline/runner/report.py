@@ -37,8 +37,8 @@ def write_mask_picture(path: Path, img: np.ndarray, poi: np.ndarray) -> Path:
 
 
 def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_width: int = 160) -> Path | None:
-    """Novel views side by side with their PoI masks: rejected pixels tinted red, never-evaluated
-    (low opacity) pixels darkened. Returns the PNG path, or None when no EXR has a PoI layer."""
+    """Novel views (the image SCR trained on: the Refined layer when the EXR has one) side by side
+    with their PoI masks: rejected pixels tinted red, never-evaluated (low opacity) pixels darkened. Returns the PNG path, or None when no EXR has a PoI layer."""
     import cv2
 
     from ..io.exr import read_view_exr
@@ -51,7 +51,8 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
         layers = view.layers
         if "POI" not in layers:
             continue
-        rgb = view.layer("Beauty")[..., :3]
+        # the picture SCR trained on: the refined render where a refiner ran, else the Gaussian render
+        rgb = layers["Refined"] if "Refined" in layers else view.layer("Beauty")[..., :3]
         img = linear_to_srgb(np.asarray(rgb, np.float32))
         poi = np.asarray(layers["POI"], np.float32)
         if poi.ndim == 3:
@@ -323,7 +324,7 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
                          + (" of both modes" if len(runs) > 1 else ""), plot))
     sheet = poi_contact_sheet(ws, ws.report_dir / "poi_masks.png")
     if sheet is not None:
-        pictures.append(("Novel views (left) and their PoI masks over the render (right: rejected pixels in red)",
+        pictures.append(("Novel views as SCR trained on them (left; warp-refined where a refiner ran) and their PoI masks (right: rejected pixels in red)",
                          sheet))
     if pictures:
         lines += ["", "## Pictures", ""]

@@ -62,7 +62,7 @@ def novel_view_images(ws: Workspace, use_refined: bool = True):
     return out
 
 
-def _export_layers(ws: Workspace, result, work_height: int) -> None:
+def _export_layers(ws: Workspace, result, work_height: int, use_refined: bool = True) -> None:
     """The PoI layers of every novel view into its EXR, a mask picture each, and the kept fractions."""
     from ..io.exr import CELL_SIZE, add_layers, image_size, read_header, read_view_exr
     from ..runner.report import write_mask_picture
@@ -83,7 +83,9 @@ def _export_layers(ws: Workspace, result, work_height: int) -> None:
         view = read_view_exr(exr)
         poi = np.asarray(view.layer("POI"), np.float32)
         fractions[e["name"]] = float((poi >= 0.5).mean())
-        write_mask_picture(ws.novel_dir / "masks" / f"{e['name']}.png", linear_to_srgb(view.layer("Beauty")[..., :3]),
+        shown = view.layers.get("Refined") if use_refined else None  # the picture SCR trained on
+        shown = view.layer("Beauty")[..., :3] if shown is None else shown
+        write_mask_picture(ws.novel_dir / "masks" / f"{e['name']}.png", linear_to_srgb(np.asarray(shown, np.float32)),
                            poi)
     remove_orphans(ws.novel_dir / "masks", fractions, ".png")
     write_json_atomic(ws.novel_dir / "poi_summary.json", fractions)
@@ -109,7 +111,7 @@ def job(ctx: StageContext) -> dict:
         return {"status": "cancelled"}
     torch_save_atomic(head_state(result.head), ws.scr_dir / "head.pt")
     if cfg["scr"].get("export_layers", True):
-        _export_layers(ws, result, int(sc["buffer"].get("image_height", 480)))
+        _export_layers(ws, result, int(sc["buffer"].get("image_height", 480)), use_refined)
     return {"iterations": result.iterations, "poi_kept": result.poi_kept, "novel_total": result.novel_total,
             "poi_fraction": result.poi_fraction, "gate_opened_at": result.gate_opened_at,
             "seconds": result.seconds, "mode": sc.get("mode"),
