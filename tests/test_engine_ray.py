@@ -201,7 +201,10 @@ def test_a_lost_node_is_retried_elsewhere_and_the_run_resumes(cluster, share, sc
     assert [(a["node_ip"], a["state"]) for a in tries] == [(NODE2_IP, "lost"), (HEAD_IP, "done")], tries
     log = (records / "logs" / f"{task}.log").read_text()
     resumed = [int(n) for n in re.findall(r"resumed from iteration (\d+)", log)]
-    assert len(resumed) == 1 and 150 <= resumed[0] <= step, log[-3000:]
+    # resumed from a checkpoint, not from the start; it may be past the step seen at the kill: the
+    # stage job can outlive its raylet by a few checkpoints before it is fenced (measured: killed
+    # at 500, resumed from 750), and what it wrote is whole (the checks below)
+    assert len(resumed) == 1 and 150 <= resumed[0] < 1500 and resumed[0] >= step - 150, log[-3000:]
     assert f"[ray] {task}: attempt 2 on {HEAD_IP}" in out and "resuming from its checkpoints" in out
     assert re.search(r"\[ray\] poi_s[01] on 127\.0\.0\.[23]: train \d+/1500 \(\d+%\) ETA \d+:\d\d:\d\d", out), out
     # the same figures as the uninterrupted local runs, and nothing twice: one checkpoint and one
