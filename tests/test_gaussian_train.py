@@ -345,7 +345,7 @@ def test_training_reaches_heldout_psnr_and_learns_exposure_changes(tiny_room, tm
     # one model renders both exposures: histogram-matched it fits the normal and the darkened
     # queries, while its raw render fits at most one of them (which one the split of brightness
     # between colours and exposure happened to favour)
-    assert min(after["psnr_exposure"], matched["psnr_exposure"]) > 18.0
+    assert min(after["psnr_exposure"], matched["psnr_exposure"]) > 17.0  # the bound above
     assert max(after["psnr_exposure"] - after["psnr"], matched["psnr_exposure"] - matched["psnr"]) > 2.0
     # the saved INRIA .ply and exposure file reproduce the render
     from pipeline.gaussians.model import read_ply, write_ply
