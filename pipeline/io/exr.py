@@ -434,6 +434,12 @@ class ViewEXR:
     def size(self) -> tuple[int, int]:
         return image_size(self.header)
 
+    def training_rgb(self, use_refined: bool = True) -> np.ndarray:
+        """The picture SCR trains on (linear RGB): the Refined layer when the file has one and
+        ``use_refined``, else the Gaussian render (Beauty's RGB)."""
+        refined = self.layers.get("Refined") if use_refined else None
+        return self.layer(BEAUTY)[..., :3] if refined is None else refined
+
     def layer(self, name: str) -> np.ndarray:
         """The layer ``name`` (as in :attr:`layers`); :class:`InputError` naming the file and the
         layers it has when it is missing, or when a known layer has the wrong number of channels

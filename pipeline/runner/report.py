@@ -51,8 +51,7 @@ def poi_contact_sheet(ws: Workspace, out_path: Path, max_views: int = 12, tile_w
         layers = view.layers
         if "POI" not in layers:
             continue
-        # the picture SCR trained on: the refined render where a refiner ran, else the Gaussian render
-        rgb = layers["Refined"] if "Refined" in layers else view.layer("Beauty")[..., :3]
+        rgb = view.training_rgb()  # the picture SCR trained on
         img = linear_to_srgb(np.asarray(rgb, np.float32))
         poi = np.asarray(layers["POI"], np.float32)
         if poi.ndim == 3:

@@ -53,9 +53,7 @@ def novel_view_images(ws: Workspace, use_refined: bool = True):
             raise StageError(f"{path}: missing; run the 'render' stage first")
         exr = read_view_exr(path)
         beauty = exr.layer("Beauty")
-        rgb = exr.layers.get("Refined") if use_refined else None
-        if rgb is None:
-            rgb = beauty[..., :3]
+        rgb = exr.training_rgb(use_refined)
         alpha = beauty[..., 3] if beauty.shape[2] == 4 else None
         img = (linear_to_srgb(np.asarray(rgb, np.float32)) * 255.0 + 0.5).astype(np.uint8)
         out.append(ViewImage(v, img, None if alpha is None else np.asarray(alpha, np.float32)))
@@ -83,10 +81,8 @@ def _export_layers(ws: Workspace, result, work_height: int, use_refined: bool = 
         view = read_view_exr(exr)
         poi = np.asarray(view.layer("POI"), np.float32)
         fractions[e["name"]] = float((poi >= 0.5).mean())
-        shown = view.layers.get("Refined") if use_refined else None  # the picture SCR trained on
-        shown = view.layer("Beauty")[..., :3] if shown is None else shown
-        write_mask_picture(ws.novel_dir / "masks" / f"{e['name']}.png", linear_to_srgb(np.asarray(shown, np.float32)),
-                           poi)
+        write_mask_picture(ws.novel_dir / "masks" / f"{e['name']}.png",
+                           linear_to_srgb(np.asarray(view.training_rgb(use_refined), np.float32)), poi)
     remove_orphans(ws.novel_dir / "masks", fractions, ".png")
     write_json_atomic(ws.novel_dir / "poi_summary.json", fractions)
 
