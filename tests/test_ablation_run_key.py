@@ -1,6 +1,8 @@
 """An ablation run's stored result is reused only for the same settings and the same views
 (pipeline.runner.ablation.run_key): a rerun with another SCR setting, or after the novel views were
 rendered again, trains again instead of reporting a stale figure."""
+import json
+
 from pipeline.runner.ablation import _run_config, comparable, run_key
 from pipeline.runner.workspace import Workspace
 
@@ -24,8 +26,43 @@ def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(
     ]
     assert len(set(others + [key])) == len(others) + 1
     assert run_key(ws, _run_config(cfg, "por", 0, 100)) != run_key(ws, _run_config(cfg, "por", 0, 200))
+    base = run_key(ws, _run_config(cfg, "base", 0, None))
     ws.update_stage("render", output_key="views-2")  # the views were rendered again (e.g. another refiner)
     assert run_key(ws, _run_config(cfg, "poi", 0, None)) != key
+    assert run_key(ws, _run_config(cfg, "base", 0, None)) == base  # base does not read the novel views
+    ws.update_stage("capture", output_key="cap-2")
+    assert run_key(ws, _run_config(cfg, "base", 0, None)) != base
+
+
+def test_a_result_stored_under_the_older_key_is_reused_once_and_rekeyed(tmp_path, monkeypatch):
+    """Results stored before base stopped depending on the renders (key over capture and render)
+    are still for these inputs: the ablation returns them without training and stores the new key;
+    one whose older key does not match trains again."""
+    from pipeline.runner import ablation
+
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir(parents=True, exist_ok=True)
+    ws.update_stage("capture", output_key="cap-1")
+    ws.update_stage("render", output_key="views-1")
+    for folder in ("capture", "gaussians", "novel"):
+        (ws.root / folder).mkdir()
+    cfg = {"scr": {"iterations": 10}, "evaluate": {"ransac": "poselib"}}
+    run_cfg = _run_config(cfg, "base", 0, None)
+    done = ws.root / "ablation" / "base_s0" / "result.json"
+    done.parent.mkdir(parents=True)
+    old = {"mode": "base", "seed": 0, "key": ablation.legacy_run_key(ws, run_cfg),
+           "train": {"seconds": 1.0}, "eval": {"median_translation_cm": 2.49}}
+    done.write_text(json.dumps(old))
+    trained = []  # stand-ins that record whether training ran (what this test asserts); the real
+    # training and evaluation of ablation runs are exercised in test_engine_ray.py
+    monkeypatch.setattr(ablation.train_stage, "job", lambda ctx: trained.append(ctx) or {"seconds": 2.0})
+    monkeypatch.setattr(ablation.evaluate_stage, "job", lambda ctx: {"median_translation_cm": 9.0})
+    got = ablation.run_one(str(ws.root), cfg, "base", 0)
+    assert not trained and got["eval"]["median_translation_cm"] == 2.49
+    assert json.loads(done.read_text())["key"] == run_key(ws, run_cfg) != old["key"]
+    done.write_text(json.dumps({**old, "key": "some-other-key"}))
+    got = ablation.run_one(str(ws.root), cfg, "base", 0)
+    assert len(trained) == 1 and got["eval"]["median_translation_cm"] == 9.0
 
 
 def test_comparable_drops_only_what_differs_between_two_runs_of_the_same_settings():

@@ -122,7 +122,10 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, needs=None) -> dict | No
     done = sub.root / "result.json"
     key = run_key(ws, run_cfg)
     stored = json.loads(done.read_text()) if done.is_file() else None
-    if stored is not None and stored.get("key") == key:
+    if stored is not None and stored.get("key") in (key, legacy_run_key(ws, run_cfg)):
+        if stored["key"] != key:  # keyed by the older, stricter rule: still for these inputs
+            stored["key"] = key
+            write_json_atomic(done, stored)
         return stored
     if stored is not None:
         print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
@@ -141,8 +144,17 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, needs=None) -> dict | No
 
 def run_key(ws: Workspace, run_cfg: dict) -> str:
     """What one run's result depends on: its SCR and evaluation settings and the results of the
-    stages upstream of training (the capture and the rendered views). A stored result with another
-    key is stale and runs again."""
+    stages its training reads (train_stage.dependencies: the capture, and the rendered views except
+    for base, which trains on the mapping views alone; so switching the refiner reruns every mode
+    but base). A stored result with another key is stale and runs again."""
+    upstream = {s: ws.stage_entry(s).get("output_key") for s in train_stage.dependencies(run_cfg)}
+    return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
+
+
+def legacy_run_key(ws: Workspace, run_cfg: dict) -> str:
+    """The key results were stored under before base stopped depending on the renders (capture and
+    render for every mode). It names strictly more inputs than :func:`run_key`, so a stored result
+    that matches it is also current; it is accepted once and stored again under the new key."""
     upstream = {s: ws.stage_entry(s).get("output_key") for s in ("capture", "render")}
     return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
 
