@@ -2,14 +2,18 @@
 
 # The demo command's own settings over the defaults. The photo-textured room converges faster than
 # the former procedural one (mapping median 2.5 px after 3000 iterations, base mode), and the demo
-# trains SCR twice (the default mode and base beside it): 3000 iterations each; a 20k cap on the
-# Gaussians keeps the 3DGS stage's time (the photographs densify the model to any cap quickly).
+# trains SCR twice (the default mode and base beside it): 3000 iterations each (6000: poi 6.62
+# against 6.43 cm on seed 0, no better). With the warp the Gaussian model gives the novel views'
+# geometry only: 500 iterations, a 10k cap and the room's exact depth as its depth loss cost 435 s
+# (loaded) where 1500 / 20k without depth took 1789 s, for poi 6.43 cm / 2.22 deg, 75 % within
+# 10 cm / 5 deg, against 5.13 cm / 2.43 deg, 62.5 % (seed 0, 8 queries; base 6.52 cm either way).
 # Measured on seed 0 (README, "The demo room"): the room's exact depth as SCR's 3D term
 # (scr.depth_weight; without it the heads' points lay 0.2-3.6 m too far along their rays), 96 novel
 # views refined by the warp (the photos' pixels where the exact reference depth agrees) and PoI
 # judging them before they train (hold_novel_until_gate): poi 5.13 cm against base 6.52 cm; with 24
 # raw novel views and RGB only it was poi 9.68 against base 8.67 cm.
-DEMO = {"scene": {"source": "demo"}, "gaussians": {"max_gaussians": 20000}, "novel": {"count": 96},
+DEMO = {"scene": {"source": "demo"}, "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
+        "novel": {"count": 96},
         "render": {"refiner": "warp"},
         "scr": {"iterations": 3000, "depth_weight": 1.0, "hold_novel_until_gate": True}}
 # Reduced sizes for CI and quick looks (--small): they exercise every stage, not the accuracy (at
@@ -18,7 +22,7 @@ DEMO = {"scene": {"source": "demo"}, "gaussians": {"max_gaussians": 20000}, "nov
 # every key DEMO sets, so a config file of SMALL_DEMO alone is `demo --small`.
 SMALL_DEMO = {
     "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
-    "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 20000},
+    "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 10000, "depth_weight": 1.0},
     "novel": {"count": 8},
     "render": {"refiner": "warp"},
     "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}, "depth_weight": 1.0,
