@@ -25,11 +25,13 @@ start, setup_end, end = (float(a) for a in sys.argv[1:4])
 print(f"bash scripts/demo.sh, set-up included: {end - start:.0f} s ({(end - start) / 60:.1f} min); "
       f"set-up {setup_end - start:.0f} s")
 total_stages = 0.0
+main = json.loads(Path("poi_demo/manifest.json").read_text())["stages"]
 for manifest in [Path("poi_demo/manifest.json")] + sorted(Path("poi_demo/compare").glob("*/manifest.json")):
     label = "" if manifest.parent.name == "poi_demo" else f"{manifest.parent.name}: "
     stages = json.loads(manifest.read_text())["stages"]
     for name, entry in stages.items():
-        if isinstance(entry, dict) and entry.get("seconds") is not None:
+        shared = label and main.get(name, {}).get("started") == entry.get("started")  # the upstream a compare run reuses
+        if isinstance(entry, dict) and entry.get("seconds") is not None and not shared:
             total_stages += float(entry["seconds"])
             print(f"  {label + name:16s} {float(entry['seconds']):7.1f} s")
 if total_stages:

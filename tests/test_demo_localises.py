@@ -1,0 +1,43 @@
+"""The demo as a new user runs it (the full preset, not ``--small``) localises its queries.
+
+``pipeline/run.py demo`` in a subprocess: Cycles renders of the photo-textured room, the cheap
+depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it, and
+the report. About 6 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of
+the preset: poi 6.2-7.1 cm median (6.43 cm with one torch thread on seed 0) and 62.5-87.5 % of the
+8 queries within 10 cm / 5 deg; base 6.5-8.7 cm. The bounds below leave room for the float
+rounding that moves a median of 8 queries by about a centimetre, and stay far below what a broken
+stage gives (the former procedural room: 34.8 cm; the unrefined 24-view demo: 9.7 cm; a head that
+did not learn: metres).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
+    ws = tmp_path / "demo"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # hang guard only, far above the ~6 min idle run (a loaded CI machine takes several times that)
+    proc = subprocess.run([sys.executable, str(ROOT / "pipeline" / "run.py"), "demo", "--workspace", str(ws)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=7200)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    poi = json.loads((ws / "eval" / "summary.json").read_text())
+    base = json.loads((ws / "compare" / "base" / "eval" / "summary.json").read_text())
+    assert poi["frames"] == 8 and base["frames"] == 8
+    assert poi["median_translation_cm"] < 10.0 and poi["median_rotation_deg"] < 4.0, poi
+    assert poi["recall_10cm_5deg"] >= 0.5, poi
+    assert base["median_translation_cm"] < 15.0, base  # base is trained and evaluated on the same capture
+    train = json.loads((ws / "manifest.json").read_text())["stages"]["train"]["summary"]
+    assert 0.02 < train["poi_fraction"] < 0.6, train  # the filter kept some novel cells, not all
+    report = (ws / "report" / "report.md").read_text()
+    for label, s in (("poi (default)", poi), ("base", base)):
+        row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))
+        cells = [c.strip() for c in row.split("|")[1:-1]]
+        assert cells[1] == "8" and cells[2] == f"{s['median_translation_cm']:.2f}", row
+        assert f"{100 * s['recall_10cm_5deg']:.1f} %" in cells, row
