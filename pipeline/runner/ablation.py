@@ -147,15 +147,18 @@ def run_key(ws: Workspace, run_cfg: dict) -> str:
     stages its training reads (train_stage.dependencies: the capture, and the rendered views except
     for base, which trains on the mapping views alone; so switching the refiner reruns every mode
     but base). A stored result with another key is stale and runs again."""
-    upstream = {s: ws.stage_entry(s).get("output_key") for s in train_stage.dependencies(run_cfg)}
-    return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
+    return _key_over(ws, run_cfg, train_stage.dependencies(run_cfg))
 
 
 def legacy_run_key(ws: Workspace, run_cfg: dict) -> str:
     """The key results were stored under before base stopped depending on the renders (capture and
     render for every mode). It names strictly more inputs than :func:`run_key`, so a stored result
     that matches it is also current; it is accepted once and stored again under the new key."""
-    upstream = {s: ws.stage_entry(s).get("output_key") for s in ("capture", "render")}
+    return _key_over(ws, run_cfg, ("capture", "render"))
+
+
+def _key_over(ws: Workspace, run_cfg: dict, stages) -> str:
+    upstream = {s: ws.stage_entry(s).get("output_key") for s in stages}
     return fingerprint("ablation-run", run_cfg.get("scr"), run_cfg.get("evaluate"), upstream)
 
 

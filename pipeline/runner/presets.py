@@ -4,8 +4,8 @@
 # the former procedural one (mapping median 2.5 px after 3000 iterations, base mode), and the demo
 # trains SCR twice (the default mode and base beside it): 3000 iterations each (6000: poi 6.62
 # against 6.43 cm on seed 0, no better). With the warp the Gaussian model gives the novel views'
-# geometry only: 500 iterations, a 10k cap and the room's exact depth as its depth loss cost 435 s
-# (loaded) where 1500 / 20k without depth took 1789 s, for poi 6.43 cm / 2.22 deg, 75 % within
+# geometry only: 500 iterations, a 10k cap and the room's exact depth as its depth loss cost 44 s
+# idle (435 s loaded, where 1500 / 20k without depth took 1789 s), for poi 6.43 cm / 2.22 deg, 75 % within
 # 10 cm / 5 deg, against 5.13 cm / 2.43 deg, 62.5 % (seed 0, 8 queries; base 6.52 cm either way).
 # Measured on seed 0 (README, "The demo room"): the room's exact depth as SCR's 3D term
 # (scr.depth_weight; without it the heads' points lay 0.2-3.6 m too far along their rays), 96 novel
