@@ -181,14 +181,14 @@ def test_depth_term_sees_the_error_along_the_ray_that_reprojection_cannot():
     pixels = torch.tensor([[50.0, 40.0], [60.0, 40.0], [55.0, 40.0]])
     _, err, _ = reprojection(coords, pixels, K, R, t)
     assert float(err.detach()[1]) == pytest.approx(0.0, abs=1e-4)  # on the ray: reprojection is blind to it
-    term = depth_term(coords, target, K, R, t, tau=50.0)
+    term = depth_term(coords, target, K, R, t, tau=50.0).detach()
     d = math.sqrt(0.05 ** 2 + 0.5 ** 2)
-    assert float(term.detach()[0]) == pytest.approx(0.0, abs=1e-4)
-    assert float(term.detach()[1]) == pytest.approx(50 * math.tanh(d * 100 / 2.0 / 50), rel=1e-4)
-    assert float(term.detach()[2]) == 0.0
+    assert float(term[0]) == pytest.approx(0.0, abs=1e-4)
+    assert float(term[1]) == pytest.approx(50 * math.tanh(d * 100 / 2.0 / 50), rel=1e-4)
+    assert float(term[2]) == 0.0
     plain, _, _ = ace_loss(coords, pixels, K, R, t, tau=50.0)
     with_depth, _, _ = ace_loss(coords, pixels, K, R, t, tau=50.0, target=target, depth_weight=2.0)
-    assert float((with_depth - plain).detach()) == pytest.approx(2.0 * float(term.detach().sum()) / 3, rel=1e-4)
+    assert float((with_depth - plain).detach()) == pytest.approx(2.0 * float(term.sum()) / 3, rel=1e-4)
     with_depth.backward()
     assert torch.isfinite(coords.grad).all() and float(coords.grad[1].abs().sum()) > 0
 
