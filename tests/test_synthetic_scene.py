@@ -245,3 +245,24 @@ def test_queries_sit_in_gaps_of_the_mapping_path():
     assert all(nearest_step(plain_map, q) <= 0.5 * plain_step + 1e-9 for q in plain_query)
     # the gap_views ring positions nearest each query are empty: at least 1.5 ring steps to a mapping camera
     assert all(nearest_step(gap_map, q) >= 1.5 * gap_step - 1e-9 for q in gap_query)
+
+
+def test_demo_lens_is_a_config_key():
+    """``demo.fov_deg`` reaches the capture's cameras: fx = width / 2 / tan(fov / 2), the same for
+    mapping and query views; unset, the 75-degree lens of before (existing workspaces unchanged)."""
+    import math
+
+    from pipeline.core.config import DEFAULTS, build_config
+    from pipeline.core.errors import ConfigError
+    from pipeline.stages.capture import demo_capture_config
+
+    base = DEFAULTS["demo"]
+    assert "fov_deg" not in base and demo_capture_config(base).fov_deg == 75.0
+    cfg = demo_capture_config({**base, "fov_deg": 90.0})
+    mapping, query = camera_path(cfg)
+    for v in mapping + query:
+        assert v.camera.fx == pytest.approx(cfg.width / 2 / math.tan(math.radians(45.0)))
+        assert v.camera.fy == v.camera.fx and v.camera.cx == cfg.width / 2
+    assert build_config(overrides=["demo.fov_deg=90"])["demo"]["fov_deg"] == 90.0
+    with pytest.raises(ConfigError, match="fov_deg"):
+        build_config(overrides=["demo.fov_deg=0"])

@@ -76,6 +76,8 @@ SCHEMA: dict[str, Key] = {
     "demo.samples": Key(int, 4, "demo room: Cycles samples per pixel (they only anti-alias)", min=1),
     "demo.seed": Key(int, 0, "demo room: random seed of the camera placement", min=0),
     "demo.sparse_points": Key(int, 4000, "demo room: sparse points of its COLMAP model", min=0),
+    "demo.fov_deg": Key(float, 75.0, "demo room: horizontal field of view of the capture's lens (degrees)",
+                        gt=0, max=170, optional=True),
     "demo.gap_views": Key(int, 3, "demo room: mapping positions left out around each query (the queries sit in gaps "
                           "of the mapping trajectory, which novel views fill; 0: queries between mapping views)",
                           min=0),

@@ -59,14 +59,20 @@ def write_colmap(views, points, colors, out_dir: Path, capture: Capture | None =
                        "kinds": {n: v.kind for n, v in zip(names, views)}})
 
 
-def _from_demo(ctx: StageContext) -> Capture:
-    from ..blender.demo_room import SyntheticCaptureConfig, render_synthetic_capture
+def demo_capture_config(d: dict):
+    """The demo room's ``SyntheticCaptureConfig`` from the config's ``[demo]`` section."""
+    from ..blender.demo_room import SyntheticCaptureConfig
 
-    d = ctx.section("demo")
-    sc = SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
-                                height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
-                                sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)))
-    return render_synthetic_capture(ctx.ws.capture_dir, sc)
+    return SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
+                                  height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
+                                  sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)),
+                                  fov_deg=float(d.get("fov_deg", 75.0)))
+
+
+def _from_demo(ctx: StageContext) -> Capture:
+    from ..blender.demo_room import render_synthetic_capture
+
+    return render_synthetic_capture(ctx.ws.capture_dir, demo_capture_config(ctx.section("demo")))
 
 
 def _from_colmap(ctx: StageContext) -> Capture:
