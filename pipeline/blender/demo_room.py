@@ -67,7 +67,11 @@ class SyntheticCaptureConfig:
 # held ~70 px/m of real detail, and SCR's errors followed it: 7-14 cm on the blurrier walls, 3-5 cm
 # on the sharper ones, metres on the floor. Each wall: one HDRI's six headings at the horizon and
 # four looking down (pitch -52: far enough apart there too); no two tiles show the same part of a
-# photograph (tests/test_synthetic_scene.py).
+# photograph (tests/test_synthetic_scene.py). East and west are the exceptions: looking down, the
+# forest and sunset HDRIs show gravel and cobblestones, and the queries facing those walls were the
+# ones SCR placed 7-13 cm off in every setting (north / south: 1-6 cm). Their lower rows are the
+# forest's canopy and the courtyard's roof trusses (pitch +50) instead: seed 0, SCR at 480 px and
+# 6000 iterations, the east queries went from 21.3 / 10.4 cm to 2.7 / 2.0 cm (README, "The demo room").
 _T, _F = 176, 60.0  # mosaic tile (px) and its field of view (deg)
 _SIX, _FOUR, _THREE = [k / 6 for k in range(6)], [k / 4 for k in range(4)], [k / 3 for k in range(3)]
 
@@ -77,7 +81,10 @@ def _band(hdri, pitch, us):
 
 
 def _wall(hdri, below=None):
-    return PhotoMosaic(_band(hdri, 0.0, _SIX) + _band(below or hdri, -52.0, _FOUR), 5, 2, _T)
+    """Six headings of ``hdri`` at the horizon over four of ``below`` = (HDRI, pitch); default: the
+    same HDRI looking down (pitch -52)."""
+    b_hdri, b_pitch = below or (hdri, -52.0)
+    return PhotoMosaic(_band(hdri, 0.0, _SIX) + _band(b_hdri, b_pitch, _FOUR), 5, 2, _T)
 
 
 PHOTO_CROPS = {
@@ -86,8 +93,8 @@ PHOTO_CROPS = {
     "PoI Photo Ceiling": PhotoMosaic(_band("studio.exr", 50.0, (0.125, 0.375, 0.625, 0.875)), 2, 2, _T),
     "PoI Photo Wall North": _wall("interior.exr"),
     "PoI Photo Wall South": _wall("courtyard.exr"),
-    "PoI Photo Wall East": _wall("forest.exr"),
-    "PoI Photo Wall West": _wall("city.exr", below="sunset.exr"),
+    "PoI Photo Wall East": _wall("forest.exr", below=("forest.exr", 50.0)),
+    "PoI Photo Wall West": _wall("city.exr", below=("courtyard.exr", 50.0)),
     "PoI Photo Box A": PhotoCrop("sunrise.exr", 0.30, -10.0, 100.0, 384, 256),
     "PoI Photo Box B": PhotoCrop("studio.exr", 0.0, 0.0, 100.0, 384, 256),
     "PoI Photo Pillar": PhotoCrop("studio.exr", 0.5, -10.0, 60.0, 384, 256),

@@ -15,7 +15,8 @@
 DEMO = {"scene": {"source": "demo"}, "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
         "novel": {"count": 96},
         "render": {"refiner": "warp"},
-        "scr": {"iterations": 3000, "depth_weight": 1.0, "hold_novel_until_gate": True}}
+        "scr": {"iterations": 6000, "depth_weight": 1.0, "hold_novel_until_gate": True,
+                "buffer": {"image_height": 480}}}
 # Reduced sizes for CI and quick looks (--small): they exercise every stage, not the accuracy (at
 # 96 x 72 SCR has 12 x 9 feature cells per image: the queries are metres off; 160 x 120 with 24
 # mapping views and 1000 SCR iterations, ten times the CI time, was still 1.7 m off). They override
@@ -25,7 +26,8 @@ SMALL_DEMO = {
     "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 10000, "depth_weight": 1.0},
     "novel": {"count": 8},
     "render": {"refiner": "warp"},
-    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512}, "depth_weight": 1.0,
+    "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512, "image_height": 72},
+            "depth_weight": 1.0,
             "hold_novel_until_gate": True},
 }
 # The SCR modes the demo trains and evaluates beside the default mode, on the same capture and
