@@ -1,13 +1,14 @@
 """The demo as a new user runs it (the full preset, not ``--small``) localises its queries.
 
 ``pipeline/run.py demo`` in a subprocess: Cycles renders of the photo-textured room, the cheap
-depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it, and
-the report. About 6 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of
-the preset: poi 6.2-7.1 cm median (6.43 cm with one torch thread on seed 0) and 62.5-87.5 % of the
-8 queries within 10 cm / 5 deg; base 6.5-8.7 cm. The bounds below leave room for the float
-rounding that moves a median of 8 queries by about a centimetre, and stay far below what a broken
-stage gives (the former procedural room: 34.8 cm; the unrefined 24-view demo: 9.7 cm; a head that
-did not learn: metres).
+depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it
+(480-px working height, 6000 iterations each), and the report. About 11 minutes on 2 idle cores
+(README, "The demo room"). Measured on seed 0 of the preset (fresh clone): poi 3.04 cm / 1.43 deg
+and 87.5 % of the 8 queries within 10 cm / 5 deg; base 3.24 cm. The former preset (240 px, 3000
+iterations) gave poi 6.2-7.1 cm on seeds 0-2. The bounds below leave room for the float rounding
+that moves a median of 8 queries by about a centimetre (and for seeds 1-2 of the current preset,
+not measured yet), and stay far below what a broken stage gives (the former procedural room:
+34.8 cm; the unrefined 24-view demo: 9.7 cm; a head that did not learn: metres).
 """
 from __future__ import annotations
 

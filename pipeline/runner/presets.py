@@ -12,6 +12,10 @@
 # views refined by the warp (the photos' pixels where the exact reference depth agrees) and PoI
 # judging them before they train (hold_novel_until_gate): poi 5.13 cm against base 6.52 cm; with 24
 # raw novel views and RGB only it was poi 9.68 against base 8.67 cm.
+# Since 2026-12-16: SCR at a 480-px working height (the 240-px images upsampled: 4x the feature
+# cells) with 6000 iterations, and the east/west walls' gravel and cobblestones replaced
+# (demo_room.PHOTO_CROPS): seed 0 poi 3.04 cm / 1.43 deg, 87.5 % within 10 cm / 5 deg, base
+# 3.24 cm (fresh clone); either change alone left the median at 5.4-7.2 cm (README).
 DEMO = {"scene": {"source": "demo"}, "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
         "novel": {"count": 96},
         "render": {"refiner": "warp"},
