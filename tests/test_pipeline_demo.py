@@ -138,6 +138,19 @@ def test_report_puts_base_and_the_default_mode_side_by_side(demo):
         assert img is not None and img.shape[0] > 150 and img.std() > 5
 
 
+def test_demo_trains_both_modes_at_once_on_a_share_of_the_threads(demo):
+    """The demo's own SCR training and base's run side by side (their train stages overlap in
+    time), each job with half of scr.threads (2 -> 1); the share is not in config.json, so the
+    workspace stays what `all` with the same config computes (the batch test checks it reruns nothing)."""
+    ws, _ = demo
+    own, base = manifest(ws)["train"], manifest(ws / "compare" / "base")["train"]
+    assert own["started"] < base["finished"] and base["started"] < own["finished"], (own, base)
+    for w in (ws, ws / "compare" / "base"):
+        job = json.loads((w / "jobs" / "train" / "job.json").read_text())
+        assert job["params"]["config"]["scr"]["threads"] == 1
+        assert "threads" not in json.loads((w / "config.json").read_text())["scr"]
+
+
 def test_scene_blend_opens_with_capture_novel_cameras_and_gaussians(demo):
     ws, _ = demo
     gaussians = manifest(ws)["gaussians"]["summary"]["gaussians"]

@@ -253,7 +253,8 @@ def _dispatch(args, argv=None) -> int:
         from .compare import run_with_comparison
         from .presets import DEMO_COMPARE
 
-        run_with_comparison(ws, cfg, DEMO_COMPARE, force=args.force)  # base beside the default mode
+        # base beside the default mode, both SCR trainings at the same time (scr.threads shared)
+        run_with_comparison(ws, cfg, DEMO_COMPARE, force=args.force, parallel=True)
         print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
         print_outputs(ws)
         return 0

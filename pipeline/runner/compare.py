@@ -10,14 +10,16 @@ checkpoints and resume, skipped while current), with ``scr.mode`` set to the mod
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
-from ..core.config import deep_merge
+from ..core.config import deep_merge, schema_default
 from ..stages import STAGE_NAMES, run_pipeline
 from .report import COMPARE_DIR, SHARED_STAGES
 from .workspace import Workspace
 
 SHARED_FOLDERS = ("capture", "gaussians", "novel")
+SCR_STAGES = ("train", "evaluate")  # what each compared mode runs for itself
 
 
 def comparison_workspace(ws: Workspace, mode: str) -> Workspace:
@@ -40,9 +42,10 @@ def comparison_config(cfg: dict, mode: str) -> dict:
     return deep_merge(cfg, {"scr": {"mode": mode, "export_layers": False}})
 
 
-def run_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False) -> list[str]:
+def run_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False,
+                   job_threads: int | None = None) -> list[str]:
     """Train and evaluate each of ``modes`` beside the workspace's own run; returns the modes that
-    ran (the others were current)."""
+    ran (the others were current). ``job_threads``: see :func:`run_pipeline`."""
     ws = Workspace(workspace)
     ran = []
     for mode in [m for m in modes if m != cfg["scr"].get("mode")]:
@@ -51,15 +54,49 @@ def run_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False
         def log(msg, mode=mode):
             print(f"[{mode}] {msg}", flush=True)
 
-        outcomes = run_pipeline(sub.root, comparison_config(cfg, mode), ["train", "evaluate"], force=force, log=log)
+        outcomes = run_pipeline(sub.root, comparison_config(cfg, mode), list(SCR_STAGES), force=force, log=log,
+                                job_threads=job_threads)
         if any(not o.skipped for o in outcomes):
             ran.append(mode)
     return ran
 
 
-def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False) -> None:
+def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = False,
+                        parallel: bool = False) -> None:
     """Every stage of the workspace, with ``modes`` trained and evaluated beside it before the
-    report (which puts them side by side)."""
-    run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n != "report"], force=force)
-    ran = run_comparison(workspace, cfg, modes, force=force)
-    run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
+    report (which puts them side by side).
+
+    ``parallel``: the workspace's own SCR stages and the modes' run at the same time, each job with
+    an equal share of ``scr.threads`` (at least one). The share is in no key and not in
+    config.json (threads change results by float rounding only), so the workspace stays current
+    for ``all`` with the same config. On the 2-core VM two one-thread trainings side by side take
+    less wall time than two two-thread ones in turn (README, "The demo room")."""
+    others = [m for m in modes if m != cfg["scr"].get("mode")]
+    if not parallel or not others:
+        run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n != "report"], force=force)
+        ran = run_comparison(workspace, cfg, modes, force=force)
+        run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
+        return
+    run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n not in SCR_STAGES + ("report",)], force=force)
+    share = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))) // (1 + len(others)))
+    results: dict = {}
+
+    def work(name, fn):
+        try:
+            results[name] = ("ok", fn())
+        except BaseException as e:  # re-raised in the calling thread below
+            results[name] = ("error", e)
+
+    runs = [threading.Thread(target=work, daemon=True, args=(
+                "own", lambda: run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=share))),
+            threading.Thread(target=work, daemon=True, args=(
+                "modes", lambda: run_comparison(workspace, cfg, others, force=force, job_threads=share)))]
+    for t in runs:
+        t.start()
+    for t in runs:
+        while t.is_alive():  # a timed join keeps Ctrl-C working in the calling thread
+            t.join(0.5)
+    for name in ("own", "modes"):
+        if results[name][0] == "error":
+            raise results[name][1]
+    run_pipeline(workspace, cfg, ["report"], force=force or bool(results["modes"][1]))

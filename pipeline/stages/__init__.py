@@ -94,14 +94,19 @@ def stage_status(workspace, cfg: dict) -> list[tuple[str, str | None]]:
     return [(s.name, why_not_current(ctx, s)) for s in STAGES]
 
 
-def run_pipeline(workspace, cfg: dict, stages=None, *, force: bool = False, log=None) -> list[StageOutcome]:
+def run_pipeline(workspace, cfg: dict, stages=None, *, force: bool = False, log=None,
+                 job_threads: int | None = None) -> list[StageOutcome]:
     """Run ``stages`` (default: all, in order) in ``workspace``; current stages are skipped.
 
-    The config is validated before anything is written: the workspace keeps only valid configs."""
+    The config is validated before anything is written: the workspace keeps only valid configs.
+    ``job_threads``: torch threads of the stage jobs instead of ``scr.threads`` (a share of the
+    machine; in no key, see :class:`StageContext`)."""
     cfg = validate_config(cfg)
     ws = Workspace(workspace)
     write_json_atomic(ws.root / "config.json", cfg)
-    ctx = StageContext(ws, cfg) if log is None else StageContext(ws, cfg, log=log)
+    ctx = StageContext(ws, cfg, job_threads=job_threads)
+    if log is not None:
+        ctx.log = log
     names = list(stages) if stages else STAGE_NAMES
     for n in names:
         get_stage(n)

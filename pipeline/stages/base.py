@@ -50,6 +50,10 @@ class StageContext:
     parent: object | None = None
     index: int = 0
     count: int = 1
+    # Torch threads of this run's jobs when not scr.threads: how much of the machine a job may use,
+    # not what it computes (threads change results by float rounding only), so it is in no key and
+    # not in config.json. The demo sets it when it trains two modes side by side.
+    job_threads: int | None = None
 
     def section(self, name: str) -> dict:
         return self.config.get(name) or {}
@@ -241,6 +245,8 @@ def run_in_job(ctx: StageContext, name: str) -> dict:
     workdir = ws.root / "jobs" / name
     params = {"stage": name, "workspace": str(ws.root), "config": cfg}
     key = fingerprint(params)
+    if ctx.job_threads is not None:  # a share of the machine: the job's config only, not its key
+        params["config"] = {**cfg, "scr": {**cfg.get("scr", {}), "threads": int(ctx.job_threads)}}
     existing = read_json(workdir / JOB_FILE) if (workdir / JOB_FILE).exists() else None
     python = _job_python(cfg)
     status = read_status(workdir) if existing is not None else None
