@@ -2,13 +2,13 @@
 
 ``pipeline/run.py demo`` in a subprocess: Cycles renders of the photo-textured room, the cheap
 depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it
-(480-px working height, 6000 iterations each), and the report. About 11 minutes on 2 idle cores
-(README, "The demo room"). Measured on seed 0 of the preset (fresh clone): poi 3.04 cm / 1.43 deg
-and 87.5 % of the 8 queries within 10 cm / 5 deg; base 3.24 cm. The former preset (240 px, 3000
-iterations) gave poi 6.2-7.1 cm on seeds 0-2. The bounds below leave room for the float rounding
-that moves a median of 8 queries by about a centimetre (and for seeds 1-2 of the current preset,
-not measured yet), and stay far below what a broken stage gives (the former procedural room:
-34.8 cm; the unrefined 24-view demo: 9.7 cm; a head that did not learn: metres).
+(480-px working height, 6000 iterations each, side by side on one thread each), and the report.
+About 9 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of the preset:
+poi 2.9-4.0 cm / 1.2-1.6 deg median and 75-87.5 % of the 8 queries within 10 cm / 5 deg; base
+2.1-3.7 cm (benchmarks/results/demo_preset480_seeds.json). The bounds below leave room for the
+float rounding that moves a median of 8 queries by about a centimetre, and stay far below what the
+former preset gave (poi 6.2-7.1 cm on seeds 0-2) or a broken stage gives (the former procedural
+room: 34.8 cm; a head that did not learn: metres).
 """
 from __future__ import annotations
 
@@ -31,9 +31,9 @@ def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
     poi = json.loads((ws / "eval" / "summary.json").read_text())
     base = json.loads((ws / "compare" / "base" / "eval" / "summary.json").read_text())
     assert poi["frames"] == 8 and base["frames"] == 8
-    assert poi["median_translation_cm"] < 10.0 and poi["median_rotation_deg"] < 4.0, poi
-    assert poi["recall_10cm_5deg"] >= 0.5, poi
-    assert base["median_translation_cm"] < 15.0, base  # base is trained and evaluated on the same capture
+    assert poi["median_translation_cm"] < 6.0 and poi["median_rotation_deg"] < 3.0, poi
+    assert poi["recall_10cm_5deg"] >= 0.625, poi  # 5 of the 8 queries
+    assert base["median_translation_cm"] < 8.0, base  # base is trained and evaluated on the same capture
     train = json.loads((ws / "manifest.json").read_text())["stages"]["train"]["summary"]
     assert 0.02 < train["poi_fraction"] < 0.6, train  # the filter kept some novel cells, not all
     report = (ws / "report" / "report.md").read_text()
