@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.capture import Capture, write_capture_json
+from ..core.config import schema_default
 from ..core.errors import InputError
 from ..runner.workspace import write_json_atomic
 from .base import Stage, StageContext
@@ -66,7 +67,7 @@ def demo_capture_config(d: dict):
     return SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
                                   height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
                                   sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)),
-                                  fov_deg=float(d.get("fov_deg", 75.0)))
+                                  fov_deg=float(d.get("fov_deg", schema_default("demo.fov_deg"))))
 
 
 def _from_demo(ctx: StageContext) -> Capture:
