@@ -82,3 +82,32 @@ def test_comparable_drops_only_what_differs_between_two_runs_of_the_same_setting
     changed = {**other, "runs": {"poi_s0": {**other["runs"]["poi_s0"],
                                             "eval": {**run["eval"], "median_translation_cm": 2.40}}}}
     assert comparable(changed) != comparable(data)  # a figure that differs is seen
+
+
+def test_a_thread_share_reaches_the_training_but_not_the_run_key(tmp_path, monkeypatch):
+    """``ablation --threads N`` (two ablations side by side on one machine): the runs train with N
+    torch threads, their results are stored under the key of the same settings without a share, so a
+    stored run stays current whatever share the next ablation uses, and a Ray task asks for N CPUs."""
+    from pipeline.runner import ablation
+
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir(parents=True, exist_ok=True)
+    ws.update_stage("capture", output_key="cap-1")
+    ws.update_stage("render", output_key="views-1")
+    for folder in ("capture", "gaussians", "novel"):
+        (ws.root / folder).mkdir()
+    cfg = {"scr": {"iterations": 10, "threads": 2}, "evaluate": {"ransac": "poselib"}}
+    trained = []  # stand-ins recording the training's settings (what this test asserts); the real
+    # training and evaluation of ablation runs are exercised in test_engine_ray.py
+    monkeypatch.setattr(ablation.train_stage, "job", lambda ctx: trained.append(ctx.config) or {"seconds": 2.0})
+    monkeypatch.setattr(ablation.evaluate_stage, "job", lambda ctx: {"median_translation_cm": 3.0})
+    got = ablation.run_one(str(ws.root), cfg, "poa", 0, threads=1)
+    assert [c["scr"]["threads"] for c in trained] == [1]
+    assert trained[0]["scr"]["mode"] == "poa" and trained[0]["scr"]["iterations"] == 10
+    assert got["key"] == run_key(ws, _run_config(cfg, "poa", 0, None))
+    for share in (None, 1, 3):  # stored under the unshared key: current for any share
+        assert ablation.run_one(str(ws.root), cfg, "poa", 0, threads=share)["eval"]["median_translation_cm"] == 3.0
+    assert len(trained) == 1
+    tasks = ablation.ablation_tasks(ws, cfg, ["base", "poi"], [0], threads=1)
+    assert [t.cpus for t in tasks] == [1.0, 1.0, 1.0]
+    assert [t.cpus for t in ablation.ablation_tasks(ws, cfg, ["base"], [0])] == [2.0, 2.0]

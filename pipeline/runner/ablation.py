@@ -59,15 +59,17 @@ MODES = ("base", "poa", "por", "poi", "poi_3dgs")
 UPSTREAM = "upstream"
 
 
-def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None) -> dict:
+def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None, threads: int | None = None) -> dict:
     """Run the modes for each seed (the upstream stages run first when needed, once). ``poi_3dgs``
     (PoI on the raw Gaussian renders) runs only when the novel views were refined. ``engine``:
-    where the runs execute (default: here, one after another; :mod:`.engine`)."""
+    where the runs execute (default: here, one after another; :mod:`.engine`). ``threads``: torch
+    threads of each run instead of ``scr.threads``, a share of the machine (two ablations side by
+    side with one thread each): it is in no run key, so stored runs stay current whatever the share."""
     ws = Workspace(workspace)
     unknown = sorted(set(modes) - set(MODES))
     if unknown:
         raise StageError(f"ablation: unknown mode(s) {', '.join(unknown)}; modes: {', '.join(MODES)}")
-    tasks = ablation_tasks(ws, cfg, modes, seeds)
+    tasks = ablation_tasks(ws, cfg, modes, seeds, threads)
     done = (engine or LocalEngine()).run(tasks, root=ws.root / "ablation")
     results = {t.name: done[t.name] for t in tasks if t.name != UPSTREAM and done[t.name] is not None}
     table = summarise(results)
@@ -79,24 +81,26 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None
     return table
 
 
-def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds) -> list[Task]:
+def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds, threads: int | None = None) -> list[Task]:
     """The upstream stages (capture, 3DGS, novel views, renders: once, shared), then per seed the
-    runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs."""
+    runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs.
+    ``threads``: see :func:`run_ablation` (a task then asks its engine for that many CPUs)."""
     order = [m for m in ("base", "poi", "por", "poa", "poi_3dgs") if m in modes]
-    cpus, gpus = task_resources(cfg)
-    tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg), cpus=cpus, gpus=gpus, progress=str(ws.root))]
+    share = {"scr": {"threads": int(threads)}} if threads else {}
+    cpus, gpus = task_resources(deep_merge(cfg, share))
+    tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg, threads), cpus=cpus, gpus=gpus, progress=str(ws.root))]
     for seed in seeds:
         for mode in order:
             needs = (UPSTREAM,) + ((f"poi_s{seed}",) if mode == "por" and "poi" in order else ())
-            cpus, gpus = task_resources(_run_config(cfg, mode, seed, None))
-            tasks.append(Task(f"{mode}_s{seed}", run_one, (str(ws.root), cfg, mode, int(seed)), needs=needs,
+            cpus, gpus = task_resources(deep_merge(_run_config(cfg, mode, seed, None), share))
+            tasks.append(Task(f"{mode}_s{seed}", run_one, (str(ws.root), cfg, mode, int(seed), threads), needs=needs,
                               cpus=cpus, gpus=gpus, progress=str(ws.root / "ablation" / f"{mode}_s{seed}")))
     return tasks
 
 
-def run_upstream(workspace, cfg: dict, needs=None) -> None:
+def run_upstream(workspace, cfg: dict, threads: int | None = None, needs=None) -> None:
     """Task: the stages every run reads (skipped where current)."""
-    run_pipeline(workspace, cfg, ["capture", "gaussians", "sample", "render"])
+    run_pipeline(workspace, cfg, ["capture", "gaussians", "sample", "render"], job_threads=threads)
 
 
 def _run_config(cfg: dict, mode: str, seed: int, kept) -> dict:
@@ -108,9 +112,10 @@ def _run_config(cfg: dict, mode: str, seed: int, kept) -> dict:
     return deep_merge(cfg, {"scr": scr})
 
 
-def run_one(workspace, cfg: dict, mode: str, seed: int, needs=None) -> dict | None:
+def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = None, needs=None) -> dict | None:
     """Task: one mode x seed run in ``ablation/<mode>_s<seed>/`` (train, evaluate), or its stored
-    result when that is for the same settings and views; None for poi_3dgs on unrefined views."""
+    result when that is for the same settings and views; None for poi_3dgs on unrefined views.
+    ``threads``: torch threads of this run (not in its key; see :func:`run_ablation`)."""
     ws = Workspace(workspace)
     if mode == "poi_3dgs" and not refined_views(ws):  # refined renders exist: also PoI on the raw renders
         return None
@@ -131,7 +136,8 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, needs=None) -> dict | No
         print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
     print(f"[ablation] {name}", flush=True)
     reporter = _PrintReporter(sub.root, name)
-    ctx = StageContext(sub, run_cfg, log=reporter.log, reporter=reporter)
+    job_cfg = deep_merge(run_cfg, {"scr": {"threads": int(threads)}}) if threads else run_cfg
+    ctx = StageContext(sub, job_cfg, log=reporter.log, reporter=reporter)
     reporter.status.start("train")
     train = train_stage.job(ctx)
     reporter.status.start("evaluate")

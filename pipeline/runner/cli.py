@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default="base,poa,por,poi,poi_3dgs",
                    help="poi_3dgs: PoI on the raw renders, when the novel views were refined")
     p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads of each run instead of scr.threads: a share of the machine (e.g. two "
+                        "ablations side by side with 1 each); in no run key, so stored runs stay current")
     p = sub.add_parser("bench", help="time and memory per stage (demo and optionally a 7-Scenes folder)")
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--workspace-root", default="bench_workspaces")
@@ -244,7 +247,7 @@ def _dispatch(args, argv=None) -> int:
 
         cfg = config_from_args(args, use_workspace=True)
         run_ablation(args.workspace, cfg, modes=args.modes.split(","), seeds=[int(s) for s in args.seeds.split(",")],
-                     engine=make_engine(args))
+                     engine=make_engine(args), threads=args.threads)
         return 0
     if args.command == "demo":
         ws = Path(args.workspace or "poi_demo")
