@@ -72,31 +72,35 @@ def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = 
     for ``all`` with the same config. On the 2-core VM two one-thread trainings side by side take
     less wall time than two two-thread ones in turn (README, "The demo room")."""
     others = [m for m in modes if m != cfg["scr"].get("mode")]
-    if not parallel or not others:
-        run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n != "report"], force=force)
-        ran = run_comparison(workspace, cfg, modes, force=force)
-        run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
-        return
     run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n not in SCR_STAGES + ("report",)], force=force)
-    share = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))) // (1 + len(others)))
-    results: dict = {}
+    if parallel and others:
+        share = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))) // (1 + len(others)))
+        _, ran = _side_by_side(lambda: run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=share),
+                               lambda: run_comparison(workspace, cfg, others, force=force, job_threads=share))
+    else:
+        run_pipeline(workspace, cfg, list(SCR_STAGES), force=force)
+        ran = run_comparison(workspace, cfg, others, force=force)
+    run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
 
-    def work(name, fn):
+
+def _side_by_side(*calls):
+    """Run ``calls`` in threads at the same time and return their results in order; the first
+    error (in call order) is raised in the calling thread once all have ended."""
+    results: list = [None] * len(calls)
+
+    def work(i, fn):
         try:
-            results[name] = ("ok", fn())
+            results[i] = ("ok", fn())
         except BaseException as e:  # re-raised in the calling thread below
-            results[name] = ("error", e)
+            results[i] = ("error", e)
 
-    runs = [threading.Thread(target=work, daemon=True, args=(
-                "own", lambda: run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=share))),
-            threading.Thread(target=work, daemon=True, args=(
-                "modes", lambda: run_comparison(workspace, cfg, others, force=force, job_threads=share)))]
+    runs = [threading.Thread(target=work, daemon=True, args=(i, fn)) for i, fn in enumerate(calls)]
     for t in runs:
         t.start()
     for t in runs:
         while t.is_alive():  # a timed join keeps Ctrl-C working in the calling thread
             t.join(0.5)
-    for name in ("own", "modes"):
-        if results[name][0] == "error":
-            raise results[name][1]
-    run_pipeline(workspace, cfg, ["report"], force=force or bool(results["modes"][1]))
+    for state, value in results:
+        if state == "error":
+            raise value
+    return [value for _, value in results]
