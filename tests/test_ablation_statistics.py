@@ -46,3 +46,19 @@ def test_paired_differences_use_only_the_seeds_both_modes_ran():
     assert "t" not in one and "p_two_sided" not in one
     md = paired_markdown(paired)
     assert "| poi - base | 5 |" in md and "5 of 5" in md and "| poi - por | 1 |" in md
+
+
+def test_the_table_names_poi_on_refined_views_after_the_refiner_and_shows_small_kept_shares():
+    from pipeline.runner.ablation import ablation_markdown
+
+    row = {"seeds": 5, "t_cm_mean": 3.6, "t_cm_std": 0.3, "r_deg_mean": 1.1, "r_deg_std": 0.1,
+           "recall_5cm5deg_mean": 0.57, "train_s_mean": 250.0}
+    table = {"base": {**row, "poi_fraction": 0.0}, "poi": {**row, "poi_fraction": 0.00054},
+             "poi_3dgs": {**row, "poi_fraction": 0.101}}
+    md = ablation_markdown(table, "warp")
+    assert "| warp+poi | 5 | 3.60 ± 0.30 |" in md and "| 3dgs+poi |" in md and "dif+poi" not in md
+    assert "| 0.05 % |" in md and "| 10 % |" in md and "| 0 % |" in md  # 0.054 % of the cells is not "0 %"
+    assert "| dif+poi |" in ablation_markdown(table, "difix")
+    assert "| refined+poi |" in ablation_markdown(table, "my_backend")
+    plain = ablation_markdown({"base": table["base"], "poi": table["poi"]}, "none")
+    assert "| poi | 5 |" in plain  # no raw-render row: the views were not refined

@@ -244,7 +244,7 @@ def test_ablation_modes_on_the_demo_workspace(demo):
     for run in runs.values():
         assert run["eval"]["frames"] == SMALL["query"]
     md = (ws / "ablation" / "ablation.md").read_text()
-    assert "| 3dgs+poi |" in md and "| dif+poi |" in md and "| base |" in md
+    assert "| 3dgs+poi |" in md and "| warp+poi |" in md and "| base |" in md  # the demo's refiner names the row
     assert set(table) == {"base", "poi", "por", "poi_3dgs"}
     paired = result["paired"]  # poi against each other mode on the shared seed
     assert set(paired) == {"base", "por", "poi_3dgs"}

@@ -75,7 +75,7 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None
     table = summarise(results)
     paired = paired_differences(results)
     write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table, "paired": paired})
-    md = ablation_markdown(table) + paired_markdown(paired)
+    md = ablation_markdown(table, (cfg.get("render") or {}).get("refiner")) + paired_markdown(paired)
     (ws.root / "ablation" / "ablation.md").write_text(md)
     print(md)
     return table
@@ -264,14 +264,29 @@ def paired_markdown(paired: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def ablation_markdown(table: dict) -> str:
+# The table's name of poi on refined views, by refiner (the paper's "dif+poi" for Difix3D+).
+REFINED_LABELS = {"difix": "dif+poi", "warp": "warp+poi"}
+
+
+def _percent(fraction: float) -> str:
+    """A share as the table prints it: whole percent, or two decimals below 1 % (the sparse
+    setting's 0.05 % of novel cells kept must not read as 0 %)."""
+    value = 100 * fraction
+    return f"{value:.2f} %" if 0 < value < 1 else f"{value:.0f} %"
+
+
+def ablation_markdown(table: dict, refiner: str | None = None) -> str:
+    """The modes' table. ``refiner``: the render stage's (render.refiner); where the views were
+    refined (a ``poi_3dgs`` row exists), poi's row is named after it (``warp+poi``, ``dif+poi``;
+    ``refined+poi`` for another backend) beside ``3dgs+poi`` (PoI on the raw renders)."""
     lines = ["| mode | seeds | median t (cm), mean ± sd | median R (deg), mean ± sd | recall 5cm/5deg | novel kept "
              "| SCR training (s) |", "|---|---|---|---|---|---|---|"]
+    refined = REFINED_LABELS.get(str(refiner or ""), "refined+poi")
     for mode in ("base", "poa", "por", "poi_3dgs", "poi"):
         if mode in table:
             r = table[mode]
-            label = {"poi_3dgs": "3dgs+poi", "poi": "poi" if "poi_3dgs" not in table else "dif+poi"}.get(mode, mode)
+            label = {"poi_3dgs": "3dgs+poi", "poi": "poi" if "poi_3dgs" not in table else refined}.get(mode, mode)
             lines.append(f"| {label} | {r['seeds']} | {r['t_cm_mean']:.2f} ± {r['t_cm_std']:.2f} | "
                          f"{r['r_deg_mean']:.2f} ± {r['r_deg_std']:.2f} | {100 * r['recall_5cm5deg_mean']:.1f} % | "
-                         f"{100 * r['poi_fraction']:.0f} % | {r.get('train_s_mean', 0):.0f} |")
+                         f"{_percent(r['poi_fraction'])} | {r.get('train_s_mean', 0):.0f} |")
     return "\n".join(lines) + "\n"
