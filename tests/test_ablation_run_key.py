@@ -34,18 +34,24 @@ def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(
     assert run_key(ws, _run_config(cfg, "base", 0, None)) != base
 
 
-def test_a_result_stored_under_the_older_key_is_reused_once_and_rekeyed(tmp_path, monkeypatch):
-    """Results stored before base stopped depending on the renders (key over capture and render)
-    are still for these inputs: the ablation returns them without training and stores the new key;
-    one whose older key does not match trains again."""
-    from pipeline.runner import ablation
-
+def stage_workspace(tmp_path) -> Workspace:
+    """A workspace whose capture and render stages are recorded, with the folders a run links."""
     ws = Workspace(tmp_path / "ws")
     ws.root.mkdir(parents=True, exist_ok=True)
     ws.update_stage("capture", output_key="cap-1")
     ws.update_stage("render", output_key="views-1")
     for folder in ("capture", "gaussians", "novel"):
         (ws.root / folder).mkdir()
+    return ws
+
+
+def test_a_result_stored_under_the_older_key_is_reused_once_and_rekeyed(tmp_path, monkeypatch):
+    """Results stored before base stopped depending on the renders (key over capture and render)
+    are still for these inputs: the ablation returns them without training and stores the new key;
+    one whose older key does not match trains again."""
+    from pipeline.runner import ablation
+
+    ws = stage_workspace(tmp_path)
     cfg = {"scr": {"iterations": 10}, "evaluate": {"ransac": "poselib"}}
     run_cfg = _run_config(cfg, "base", 0, None)
     done = ws.root / "ablation" / "base_s0" / "result.json"
@@ -90,12 +96,7 @@ def test_a_thread_share_reaches_the_training_but_not_the_run_key(tmp_path, monke
     stored run stays current whatever share the next ablation uses, and a Ray task asks for N CPUs."""
     from pipeline.runner import ablation
 
-    ws = Workspace(tmp_path / "ws")
-    ws.root.mkdir(parents=True, exist_ok=True)
-    ws.update_stage("capture", output_key="cap-1")
-    ws.update_stage("render", output_key="views-1")
-    for folder in ("capture", "gaussians", "novel"):
-        (ws.root / folder).mkdir()
+    ws = stage_workspace(tmp_path)
     cfg = {"scr": {"iterations": 10, "threads": 2}, "evaluate": {"ransac": "poselib"}}
     trained = []  # stand-ins recording the training's settings (what this test asserts); the real
     # training and evaluation of ablation runs are exercised in test_engine_ray.py
