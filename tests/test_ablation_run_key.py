@@ -112,3 +112,16 @@ def test_a_thread_share_reaches_the_training_but_not_the_run_key(tmp_path, monke
     tasks = ablation.ablation_tasks(ws, cfg, ["base", "poi"], [0], threads=1)
     assert [t.cpus for t in tasks] == [1.0, 1.0, 1.0]
     assert [t.cpus for t in ablation.ablation_tasks(ws, cfg, ["base"], [0])] == [2.0, 2.0]
+
+
+def test_a_thread_share_below_one_is_refused_before_anything_runs(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for bad in ("0", "-2", "two"):
+        proc = subprocess.run([sys.executable, str(root / "pipeline" / "run.py"), "ablation", "-w", str(tmp_path / "ws"),
+                               "--threads", bad], cwd=root, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "--threads" in proc.stderr and "at least 1" in proc.stderr, proc.stderr
+        assert not (tmp_path / "ws").exists()

@@ -36,6 +36,16 @@ def _common(p: argparse.ArgumentParser, workspace_required: bool = True) -> None
     p.add_argument("--small", action="store_true", help="reduced sizes (quick check, CI)")
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return value
+
+
 def _engine_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: here, one run after another (default); ray: each run a task on a Ray cluster")
@@ -71,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default="base,poa,por,poi,poi_3dgs",
                    help="poi_3dgs: PoI on the raw renders, when the novel views were refined")
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
+    p.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                    help="torch threads of each run instead of scr.threads: a share of the machine (e.g. two "
                         "ablations side by side with 1 each); in no run key, so stored runs stay current")
     p = sub.add_parser("bench", help="time and memory per stage (demo and optionally a 7-Scenes folder)")
