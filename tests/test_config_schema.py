@@ -224,3 +224,13 @@ def test_cli_names_a_corrupt_or_invalid_saved_config(tmp_path):
         line = _one_error_line(_run_cli("train", "-w", str(ws)))
         assert str(saved) in line and problem in line, line
         assert saved.read_text() == text
+
+
+def test_with_threads_sets_only_the_share_and_leaves_the_config_alone():
+    from pipeline.core.config import with_threads
+    cfg = {"scr": {"mode": "poi", "threads": 2}, "demo": {"n_query": 8}}
+    assert with_threads(cfg, None) is cfg
+    shared = with_threads(cfg, 1)
+    assert shared == {"scr": {"mode": "poi", "threads": 1}, "demo": {"n_query": 8}}
+    assert cfg["scr"]["threads"] == 2  # the caller's config (and so its keys) is untouched
+    assert with_threads({"demo": {}}, 3)["scr"] == {"threads": 3}

@@ -250,6 +250,13 @@ def deep_merge(base: dict, override: dict) -> dict:
     return out
 
 
+def with_threads(cfg: dict, threads: int | None) -> dict:
+    """``cfg`` with ``scr.threads`` set to ``threads`` (a job's share of the machine), or ``cfg``
+    itself when ``threads`` is None. The share is what a run may use, not what it computes
+    (threads change results by float rounding only): callers keep it out of keys."""
+    return cfg if threads is None else deep_merge(cfg, {"scr": {"threads": int(threads)}})
+
+
 def _warn_once(tag: str, message: str) -> None:
     if tag not in _WARNED:
         _WARNED.add(tag)

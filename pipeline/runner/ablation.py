@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.config import deep_merge
+from ..core.config import deep_merge, with_threads
 from ..core.errors import StageError
 from ..stages import evaluate as evaluate_stage
 from ..stages import run_pipeline
@@ -86,13 +86,12 @@ def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds, threads: int | None =
     runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs.
     ``threads``: see :func:`run_ablation` (a task then asks its engine for that many CPUs)."""
     order = [m for m in ("base", "poi", "por", "poa", "poi_3dgs") if m in modes]
-    share = {"scr": {"threads": int(threads)}} if threads else {}
-    cpus, gpus = task_resources(deep_merge(cfg, share))
+    cpus, gpus = task_resources(with_threads(cfg, threads))
     tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg, threads), cpus=cpus, gpus=gpus, progress=str(ws.root))]
     for seed in seeds:
         for mode in order:
             needs = (UPSTREAM,) + ((f"poi_s{seed}",) if mode == "por" and "poi" in order else ())
-            cpus, gpus = task_resources(deep_merge(_run_config(cfg, mode, seed, None), share))
+            cpus, gpus = task_resources(with_threads(_run_config(cfg, mode, seed, None), threads))
             tasks.append(Task(f"{mode}_s{seed}", run_one, (str(ws.root), cfg, mode, int(seed), threads), needs=needs,
                               cpus=cpus, gpus=gpus, progress=str(ws.root / "ablation" / f"{mode}_s{seed}")))
     return tasks
@@ -136,8 +135,7 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = No
         print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
     print(f"[ablation] {name}", flush=True)
     reporter = _PrintReporter(sub.root, name)
-    job_cfg = deep_merge(run_cfg, {"scr": {"threads": int(threads)}}) if threads else run_cfg
-    ctx = StageContext(sub, job_cfg, log=reporter.log, reporter=reporter)
+    ctx = StageContext(sub, with_threads(run_cfg, threads), log=reporter.log, reporter=reporter)
     reporter.status.start("train")
     train = train_stage.job(ctx)
     reporter.status.start("evaluate")

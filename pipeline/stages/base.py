@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.capture import Capture, View, read_capture_json
+from ..core.config import with_threads
 from ..core.errors import StageError
 from ..runner.workspace import Workspace, fingerprint
 
@@ -245,8 +246,7 @@ def run_in_job(ctx: StageContext, name: str) -> dict:
     workdir = ws.root / "jobs" / name
     params = {"stage": name, "workspace": str(ws.root), "config": cfg}
     key = fingerprint(params)
-    if ctx.job_threads is not None:  # a share of the machine: the job's config only, not its key
-        params["config"] = {**cfg, "scr": {**cfg.get("scr", {}), "threads": int(ctx.job_threads)}}
+    params["config"] = with_threads(cfg, ctx.job_threads)  # a share of the machine: the job's config, not its key
     existing = read_json(workdir / JOB_FILE) if (workdir / JOB_FILE).exists() else None
     python = _job_python(cfg)
     status = read_status(workdir) if existing is not None else None
