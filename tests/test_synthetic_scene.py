@@ -266,3 +266,31 @@ def test_demo_lens_is_a_config_key():
     assert build_config(overrides=["demo.fov_deg=90"])["demo"]["fov_deg"] == 90.0
     with pytest.raises(ConfigError, match="fov_deg"):
         build_config(overrides=["demo.fov_deg=0"])
+
+
+def test_queries_off_the_path_are_a_config_key():
+    """``demo.query_offset`` moves each query off the mapping ellipse by that much, alternately
+    outwards (nearer the walls) and inwards, and nothing else: the same headings, heights and
+    mapping views; every moved query is at least the offset away from every mapping camera. Unset,
+    the queries of before (existing workspaces unchanged)."""
+    from pipeline.core.config import DEFAULTS, build_config
+    from pipeline.core.errors import ConfigError
+    from pipeline.stages.capture import demo_capture_config
+
+    base = DEFAULTS["demo"]
+    assert "query_offset" not in base and demo_capture_config(base).query_offset == 0.0
+    plain_map, plain_query = camera_path(demo_capture_config(base))
+    off_map, off_query = camera_path(demo_capture_config({**base, "query_offset": 0.12}))
+    for a, b in zip(plain_map, off_map):
+        np.testing.assert_allclose(a.t, b.t)
+    for j, (a, b) in enumerate(zip(plain_query, off_query)):
+        np.testing.assert_allclose(a.R, b.R)
+        assert b.centre[2] == pytest.approx(a.centre[2])
+        ca, cb = np.asarray(a.centre[:2]), np.asarray(b.centre[:2])
+        grow = np.linalg.norm(cb) - np.linalg.norm(ca)  # outwards for even queries, inwards for odd
+        assert (grow > 0.08) if j % 2 == 0 else (grow < -0.08), (j, grow)
+        assert 0.08 < np.linalg.norm(cb - ca) <= 0.12 * np.sqrt(2) + 1e-9
+        assert min(np.linalg.norm(np.asarray(m.centre[:2]) - cb) for m in off_map) > 0.08
+    assert build_config(overrides=["demo.query_offset=0.12"])["demo"]["query_offset"] == 0.12
+    with pytest.raises(ConfigError, match="query_offset"):
+        build_config(overrides=["demo.query_offset=-0.1"])

@@ -56,6 +56,10 @@ class SyntheticCaptureConfig:
     # Gaps in the mapping trajectory: the ring gets gap_views more positions per query, and the
     # gap_views positions nearest each query are left out (0: queries between mapping views).
     gap_views: int = 0
+    # Queries off the mapping path: their centres lie on the ellipse's semi-axes grown by this much
+    # (metres) for even-numbered queries and shrunk by it for odd ones (nearer the walls / farther
+    # from them than any mapping camera: places the capture missed, which novel views can reach).
+    query_offset: float = 0.0
 
 
 # ------------------------------------------------------------------------------------- scene build
@@ -262,8 +266,8 @@ def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
     f = cfg.width / 2.0 / math.tan(math.radians(cfg.fov_deg) / 2.0)
     cam = PinholeCamera(cfg.width, cfg.height, f, f, cfg.width / 2.0, cfg.height / 2.0)
 
-    def make(phi, height, heading_offset, pitch, name, kind):
-        eye = np.array([0.6 * math.cos(phi), 0.4 * math.sin(phi), height])
+    def make(phi, height, heading_offset, pitch, name, kind, offset=0.0):
+        eye = np.array([(0.6 + offset) * math.cos(phi), (0.4 + offset) * math.sin(phi), height])
         heading = phi + heading_offset
         target = eye + np.array([math.cos(heading), math.sin(heading), math.tan(pitch)])
         R, t = look_at_pose(eye, target, up=(0.0, 0.0, 1.0))
@@ -290,7 +294,8 @@ def camera_path(cfg: SyntheticCaptureConfig) -> tuple[list[View], list[View]]:
         phi = 2 * math.pi * (i + 0.5) / cfg.n_mapping_up
         mapping.append(make(phi, 1.3 + 0.1 * math.sin(3 * phi), 0.25 * math.sin(2 * phi), 0.05 + 0.2 * math.sin(5 * phi),
                             f"map_{len(mapping):03d}", "mapping"))
-    query = [make(phi, h, dh, p, f"query_{j:03d}", "query") for j, (phi, h, dh, p) in enumerate(query_specs)]
+    query = [make(phi, h, dh, p, f"query_{j:03d}", "query", cfg.query_offset * (1 if j % 2 == 0 else -1))
+             for j, (phi, h, dh, p) in enumerate(query_specs)]
     return mapping, query
 
 

@@ -81,6 +81,9 @@ SCHEMA: dict[str, Key] = {
     "demo.gap_views": Key(int, 3, "demo room: mapping positions left out around each query (the queries sit in gaps "
                           "of the mapping trajectory, which novel views fill; 0: queries between mapping views)",
                           min=0),
+    "demo.query_offset": Key(float, 0.0, "demo room: the queries' distance off the mapping path (m; alternately "
+                             "nearer the walls and farther from them than any mapping camera)", min=0, max=0.3,
+                             optional=True),
     # ------------------------------------------------------------------ gaussians: the 3DGS model
     "gaussians.ply": Key(str, "", "an existing .ply to import instead of training"),
     "gaussians.depth_weight": Key(float, 0.0, "depth loss weight where the capture has depth registered to its images "

@@ -67,7 +67,8 @@ def demo_capture_config(d: dict):
     return SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
                                   height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
                                   sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)),
-                                  fov_deg=float(d.get("fov_deg", schema_default("demo.fov_deg"))))
+                                  fov_deg=float(d.get("fov_deg", schema_default("demo.fov_deg"))),
+                                  query_offset=float(d.get("query_offset", schema_default("demo.query_offset"))))
 
 
 def _from_demo(ctx: StageContext) -> Capture:
