@@ -234,3 +234,16 @@ def test_with_threads_sets_only_the_share_and_leaves_the_config_alone():
     assert shared == {"scr": {"mode": "poi", "threads": 1}, "demo": {"n_query": 8}}
     assert cfg["scr"]["threads"] == 2  # the caller's config (and so its keys) is untouched
     assert with_threads({"demo": {}}, 3)["scr"] == {"threads": 3}
+
+
+def test_the_small_demo_sets_every_key_the_demo_sets():
+    """A config file of SMALL_DEMO alone is ``demo --small`` (tests/test_pipeline_demo.py's batch
+    test relies on it): every leaf key of DEMO is in SMALL_DEMO too."""
+    from pipeline.runner.cli import DEMO, SMALL_DEMO
+
+    def leaves(d, prefix=""):
+        return {f"{prefix}{k}" for k, v in d.items() for k in ([k] if not isinstance(v, dict) else [])} | {
+            x for k, v in d.items() if isinstance(v, dict) for x in leaves(v, f"{prefix}{k}.")}
+
+    missing = {k for k in leaves(DEMO) - leaves(SMALL_DEMO) if not k.startswith("scene.")}  # both run source demo
+    assert not missing, missing

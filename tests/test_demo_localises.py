@@ -30,9 +30,9 @@ def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     poi = json.loads((ws / "eval" / "summary.json").read_text())
     base = json.loads((ws / "compare" / "base" / "eval" / "summary.json").read_text())
-    assert poi["frames"] == 8 and base["frames"] == 8
+    assert poi["frames"] == 16 and base["frames"] == 16
     assert poi["median_translation_cm"] < 6.0 and poi["median_rotation_deg"] < 3.0, poi
-    assert poi["recall_10cm_5deg"] >= 0.625, poi  # 5 of the 8 queries
+    assert poi["recall_10cm_5deg"] >= 0.625, poi  # 10 of the 16 queries
     assert base["median_translation_cm"] < 8.0, base  # base is trained and evaluated on the same capture
     train = json.loads((ws / "manifest.json").read_text())["stages"]["train"]["summary"]
     assert 0.02 < train["poi_fraction"] < 0.6, train  # the filter kept some novel cells, not all
@@ -40,5 +40,5 @@ def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
     for label, s in (("poi (default)", poi), ("base", base)):
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))
         cells = [c.strip() for c in row.split("|")[1:-1]]
-        assert cells[1] == "8" and cells[2] == f"{s['median_translation_cm']:.2f}", row
+        assert cells[1] == "16" and cells[2] == f"{s['median_translation_cm']:.2f}", row
         assert f"{100 * s['recall_10cm_5deg']:.1f} %" in cells, row

@@ -16,7 +16,13 @@
 # cells) with 6000 iterations, and the east/west walls' gravel and cobblestones replaced
 # (demo_room.PHOTO_CROPS): seed 0 poi 3.04 cm / 1.43 deg, 87.5 % within 10 cm / 5 deg, base
 # 3.24 cm (fresh clone); either change alone left the median at 5.4-7.2 cm (README).
-DEMO = {"scene": {"source": "demo"}, "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
+# Since 2026-12-17: a sparse capture, the setting where novel views matter: 24 mapping views
+# instead of 96 and 16 queries instead of 8 (a median of 8 moved by a centimetre with float
+# rounding alone), 12 cm off the mapping path (demo.query_offset). With 96 or 48 mapping views
+# base localised the off-path queries as well as poi (2.37 / 2.62 cm against 2.30 / 2.65, seed 0);
+# with 24, seed 0: poi 3.15 cm against base 3.83 cm (README, "The demo room").
+DEMO = {"scene": {"source": "demo"}, "demo": {"n_mapping": 24, "n_query": 16, "query_offset": 0.12},
+        "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
         "novel": {"count": 96},
         "render": {"refiner": "warp"},
         "scr": {"iterations": 6000, "depth_weight": 1.0, "hold_novel_until_gate": True,
@@ -26,7 +32,7 @@ DEMO = {"scene": {"source": "demo"}, "gaussians": {"iterations": 500, "max_gauss
 # mapping views and 1000 SCR iterations, ten times the CI time, was still 1.7 m off). They override
 # every key DEMO sets, so a config file of SMALL_DEMO alone is `demo --small`.
 SMALL_DEMO = {
-    "demo": {"n_mapping": 16, "n_query": 4, "width": 96, "height": 72, "sparse_points": 2000},
+    "demo": {"n_mapping": 16, "n_query": 4, "query_offset": 0.12, "width": 96, "height": 72, "sparse_points": 2000},
     "gaussians": {"iterations": 300, "max_side": 96, "max_gaussians": 10000, "depth_weight": 1.0},
     "novel": {"count": 8},
     "render": {"refiner": "warp"},
