@@ -3,12 +3,12 @@
 ``pipeline/run.py demo`` in a subprocess: Cycles renders of the photo-textured room, the cheap
 depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it
 (480-px working height, 6000 iterations each, side by side on one thread each), and the report.
-About 9 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of the preset:
-poi 2.9-4.0 cm / 1.2-1.6 deg median and 75-87.5 % of the 8 queries within 10 cm / 5 deg; base
-2.1-3.7 cm (benchmarks/results/demo_preset480_seeds.json). The bounds below leave room for the
-float rounding that moves a median of 8 queries by about a centimetre, and stay far below what the
-former preset gave (poi 6.2-7.1 cm on seeds 0-2) or a broken stage gives (the former procedural
-room: 34.8 cm; a head that did not learn: metres).
+About 9 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of the preset
+(24 mapping views, 16 queries off the path): poi 2.8-4.1 cm / 1.2-1.3 deg median and 81-100 % of the
+16 queries within 10 cm / 5 deg; base 3.6-3.8 cm (benchmarks/results/demo_sparse_seeds.json). The
+bounds below leave room for the float rounding that moves a median by up to a centimetre, and stay
+far below what the former presets gave (poi 6.2-7.1 cm on seeds 0-2) or a broken stage gives (the
+former procedural room: 34.8 cm; a head that did not learn: metres).
 """
 from __future__ import annotations
 
