@@ -24,7 +24,7 @@ from pathlib import Path
 start, setup_end, end = (float(a) for a in sys.argv[1:4])
 print(f"bash scripts/demo.sh, set-up included: {end - start:.0f} s ({(end - start) / 60:.1f} min); "
       f"set-up {setup_end - start:.0f} s")
-total_stages = 0.0
+spans = []  # (started, finished) of every stage: the compared modes' SCR runs beside poi's overlap it
 main = json.loads(Path("poi_demo/manifest.json").read_text())["stages"]
 for manifest in [Path("poi_demo/manifest.json")] + sorted(Path("poi_demo/compare").glob("*/manifest.json")):
     label = "" if manifest.parent.name == "poi_demo" else f"{manifest.parent.name}: "
@@ -32,10 +32,16 @@ for manifest in [Path("poi_demo/manifest.json")] + sorted(Path("poi_demo/compare
     for name, entry in stages.items():
         shared = label and main.get(name, {}).get("started") == entry.get("started")  # the upstream a compare run reuses
         if isinstance(entry, dict) and entry.get("seconds") is not None and not shared:
-            total_stages += float(entry["seconds"])
+            if entry.get("started") is not None and entry.get("finished") is not None:
+                spans.append((float(entry["started"]), float(entry["finished"])))
             print(f"  {label + name:16s} {float(entry['seconds']):7.1f} s")
-if total_stages:
-    print(f"  stages: {total_stages:.0f} s; set-up and start-up: {end - start - total_stages:.0f} s")
+busy, reach = 0.0, float("-inf")  # wall time covered by at least one stage (the union of the spans)
+for a, b in sorted(spans):
+    busy += max(0.0, b - max(a, reach))
+    reach = max(reach, b)
+if busy:
+    print(f"  stages (wall time, side-by-side runs counted once): {busy:.0f} s; "
+          f"set-up and start-up: {end - start - busy:.0f} s")
 report = Path("poi_demo/report/report.md").read_text().splitlines()
 print("\n".join(line for line in report if line.startswith("|"))[:2000])
 EOF
