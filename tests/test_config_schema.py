@@ -241,9 +241,11 @@ def test_the_small_demo_sets_every_key_the_demo_sets():
     test relies on it): every leaf key of DEMO is in SMALL_DEMO too."""
     from pipeline.runner.cli import DEMO, SMALL_DEMO
 
-    def leaves(d, prefix=""):
-        return {f"{prefix}{k}" for k, v in d.items() for k in ([k] if not isinstance(v, dict) else [])} | {
-            x for k, v in d.items() if isinstance(v, dict) for x in leaves(v, f"{prefix}{k}.")}
+    def leaves(d, prefix=""):  # the dotted names of the non-table values
+        out = set()
+        for k, v in d.items():
+            out |= leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k}
+        return out
 
     missing = {k for k in leaves(DEMO) - leaves(SMALL_DEMO) if not k.startswith("scene.")}  # both run source demo
     assert not missing, missing
