@@ -4,7 +4,7 @@
 #   - ray (requirements-ray.txt, optional: `--engine ray` of batch and ablation; POI_SKIP_RAY=1 skips it);
 #   - Debian's `blender` package (3.4.1) for the `blender -b -P` path and Xvfb, xdotool, imagemagick
 #     for the real-window test (tests/test_blender_window.py), where apt is available and
-#     we are root (skipped quietly elsewhere; the bpy module covers the Python API).
+#     we are root (skipped quietly elsewhere; POI_SKIP_APT=1 skips it; the bpy module covers the Python API).
 # Usage: bash scripts/setup_env.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,6 +45,8 @@ if ! command -v blender >/dev/null 2>&1 || ! command -v Xvfb >/dev/null 2>&1; th
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq blender libegl1 libgl1-mesa-dri \
       xvfb xdotool imagemagick) \
       >/tmp/poi-apt.log 2>&1 || echo "[setup] apt-get failed (see /tmp/poi-apt.log); blender -b -P tests will skip"
+  elif [ "${POI_SKIP_APT:-0}" = 1 ]; then
+    echo "[setup] POI_SKIP_APT=1: Debian's blender and Xvfb not installed (only the blender -b -P and window tests need them)"
   else
     echo "[setup] no blender binary and no apt: blender -b -P tests will be skipped"
   fi

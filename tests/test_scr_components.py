@@ -69,7 +69,7 @@ def test_xfeat_dense_features_equal_the_reference_model(xfeat):
         theirs = ref(torch.from_numpy(gray)[None, None])[0][0]
     assert ours.shape == (64, 96 // STRIDE, 128 // STRIDE)
     assert torch.allclose(ours, theirs, atol=1e-4)
-    # bf16 autocast keeps features close (used by default on CPU)
+    # bf16 autocast keeps features close (the default on a CPU with native bfloat16, tests/test_precision.py)
     fast = encode(xfeat, gray, autocast=True)
     assert torch.nn.functional.cosine_similarity(fast.flatten(1), ours.flatten(1), dim=0).mean() > 0.98
 

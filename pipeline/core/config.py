@@ -168,7 +168,9 @@ SCHEMA: dict[str, Key] = {
                                      "false (the paper's way): train them from the start", optional=True),
     "scr.por_count": Key(int, None, "por: the number of random novel pixels to keep (required for por)", min=0,
                          nullable=True, optional=True),
-    "scr.autocast": Key(bool, True, "mixed precision (float16 on CUDA, bfloat16 on CPU)", optional=True),
+    "scr.autocast": Key(bool, None, "mixed precision: float16 on CUDA, bfloat16 on CPU; null / unset: by the hardware, on "
+                        "CUDA and on a CPU that computes bfloat16 natively (AVX512-BF16, AMX), float32 on other "
+                        "CPUs (emulated bfloat16 measured 16-24x slower than float32, docs/scr.md)", nullable=True, optional=True),
     "scr.checkpoint_every": Key(int, 500, "iterations between checkpoints (0: none); the train stage uses a tenth "
                                 "of the run (at least 50) when unset", min=0, optional=True),
     "scr.report_every": Key(int, 50, "iterations between progress reports", min=1, optional=True),
@@ -197,7 +199,8 @@ SCHEMA: dict[str, Key] = {
                                              "probability (at most once)", min=0, max=1, optional=True),
     "scr.buffer.alpha_threshold": Key(float, 0.5, "novel cells whose mean accumulated opacity is below this are "
                                       "invalid", min=0, max=1, optional=True),
-    "scr.buffer.autocast": Key(bool, True, "mixed precision while encoding", optional=True),
+    "scr.buffer.autocast": Key(bool, None, "mixed precision while encoding (unset: as scr.autocast unset)",
+                               nullable=True, optional=True),
     # ------------------------------------------------------------------ evaluate, job
     "evaluate.ransac": Key(str, "poselib", "PnP RANSAC solver of the localisation; poselib measured more accurate "
                            "than cv2 USAC (docs/scr.md)", choices=("cv2", "poselib")),

@@ -62,7 +62,7 @@ class BufferConfig:
     aug_contrast: float = _d("aug_contrast")
     novel_keep_probability: float = _d("novel_keep_probability")
     alpha_threshold: float = _d("alpha_threshold")
-    autocast: bool = _d("autocast")
+    autocast: bool | None = _d("autocast")  # None: by the hardware (precision.py)
 
 
 @dataclass

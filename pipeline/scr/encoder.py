@@ -176,8 +176,11 @@ def resize_for_encoder(image: np.ndarray, camera: PinholeCamera, height: int, so
     return gray, camera.scaled(w, h)
 
 
-def encode(encoder, gray: np.ndarray, device: str = "cpu", autocast: bool = True, source: str = "image"):
-    """Dense features ``(C, H/8, W/8)`` float32 of one grayscale image (H, W multiples of 8)."""
+def encode(encoder, gray: np.ndarray, device: str = "cpu", autocast: bool | None = None, source: str = "image"):
+    """Dense features ``(C, H/8, W/8)`` float32 of one grayscale image (H, W multiples of 8).
+    ``autocast``: mixed precision; None chooses by the hardware (:mod:`.precision`)."""
+    from .precision import amp_dtype
+
     torch = _torch()
     g = np.asarray(gray, dtype=np.float32)
     if g.shape[0] % STRIDE or g.shape[1] % STRIDE:
@@ -186,8 +189,8 @@ def encode(encoder, gray: np.ndarray, device: str = "cpu", autocast: bool = True
         raise InputError(source, "image contains NaN or infinite values")
     x = torch.from_numpy(np.ascontiguousarray(g))[None, None].to(device)
     dev_type = "cuda" if str(device).startswith("cuda") else "cpu"
-    dtype = torch.float16 if dev_type == "cuda" else torch.bfloat16
-    with torch.inference_mode(), torch.autocast(dev_type, dtype=dtype, enabled=autocast):
+    dtype = amp_dtype(device, autocast)
+    with torch.inference_mode(), torch.autocast(dev_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
         f = encoder(x)[0]
     f = f.float()
     if not torch.isfinite(f).all():

@@ -22,6 +22,7 @@ import torch
 
 from ..core.camera import PinholeCamera, camera_to_world_matrix
 from .encoder import cell_centres, encode, resize_for_encoder
+from .precision import amp_dtype
 from ..core.errors import InputError
 
 SOLVERS = ("cv2", "poselib")
@@ -44,12 +45,14 @@ class PoseEstimate:
 
 @torch.no_grad()
 def predict_correspondences(head, encoder, rgb, camera: PinholeCamera, image_height: int, device: str = "cpu",
-                            autocast: bool = True, source: str = "query"):
-    """``(pixels (n, 2), scene coords (n, 3), working camera)`` for every feature cell of an image."""
+                            autocast: bool | None = None, source: str = "query"):
+    """``(pixels (n, 2), scene coords (n, 3), working camera)`` for every feature cell of an image.
+    ``autocast``: mixed precision; None chooses by the hardware (:mod:`.precision`)."""
     gray, cam = resize_for_encoder(rgb, camera, image_height, source=source)
     f = encode(encoder, gray, device, autocast, source=source)
+    dtype = amp_dtype(device, autocast)
     with torch.autocast("cuda" if str(device).startswith("cuda") else "cpu",
-                        dtype=torch.float16 if str(device).startswith("cuda") else torch.bfloat16, enabled=autocast):
+                        dtype=dtype or torch.bfloat16, enabled=dtype is not None):
         coords = head.predict_dense(f)
     coords = coords.float().cpu().numpy().reshape(-1, 3).astype(np.float64)
     pix = cell_centres(f.shape[1], f.shape[2]).reshape(-1, 2)
@@ -104,7 +107,7 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, camera: PinholeCamera, sol
 
 
 def localize(head, encoder, queries, image_root=None, image_height: int = 480, solver: str = "poselib",
-             threshold: float = 10.0, device: str = "cpu", autocast: bool = True, progress: bool = False) -> list:
+             threshold: float = 10.0, device: str = "cpu", autocast: bool | None = None, progress: bool = False) -> list:
     """Estimate the pose of each query (a View with an image file, or a ViewImage)."""
     from tqdm import tqdm
 

@@ -27,6 +27,7 @@ from .poi_filter import MODES, PoIFilter
 from .buffer import BufferConfig, FeatureBuffer, ViewImage, build_buffer, resolved_passes
 from .head import SCRHead, head_state
 from .loss import ace_loss, circle_tau, novel_weight, reprojection
+from .precision import amp_dtype, describe
 
 
 def _d(name: str):
@@ -69,7 +70,7 @@ class SCRConfig:
     depth_weight: float = _d("depth_weight")
     por_count: int | None = _d("por_count")
     seed: int = _d("seed")
-    autocast: bool = _d("autocast")
+    autocast: bool | None = _d("autocast")  # None: by the hardware (precision.py)
     checkpoint_every: int = _d("checkpoint_every")
     report_every: int = _d("report_every")
     device: str = _d("device")
@@ -167,6 +168,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     names = [getattr(v, "view", v).name for v in list(mapping_views) + novel_views]
     key = _config_key(cfg, names)
     t0 = time.time()
+    reporter.log(describe(device, cfg.autocast))
     if workdir is not None:
         workdir.mkdir(parents=True, exist_ok=True)
     buffer_path = workdir / f"buffer-{key}.pt" if workdir is not None else None
@@ -228,8 +230,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     K, R, T = buffer.frame_K, buffer.frame_R, buffer.frame_t
     share = cfg.batch_size // world
     dev_type = "cuda" if device.type == "cuda" else "cpu"
-    amp_dtype = torch.float16 if dev_type == "cuda" else torch.bfloat16
-    scaler = torch.amp.GradScaler("cuda") if (dev_type == "cuda" and cfg.autocast) else None
+    amp = amp_dtype(device, cfg.autocast)  # None: float32 (a CPU without native bfloat16, or autocast off)
+    scaler = torch.amp.GradScaler("cuda") if (dev_type == "cuda" and amp is not None) else None
     N = cfg.iterations
     head.train()
     for it in range(start, N):
@@ -243,7 +245,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         mine = batch[rank * share:(rank + 1) * share]
         fr = frames[mine]
         x = feats[mine].to(device).float()
-        with torch.autocast(dev_type, dtype=amp_dtype, enabled=cfg.autocast):
+        with torch.autocast(dev_type, dtype=amp or torch.bfloat16, enabled=amp is not None):
             coords = model(x)
         novel = buffer.is_novel[mine].to(device)
         w_novel = novel_weight(it, N, cfg.w_max, cfg.w_min)

@@ -1,0 +1,46 @@
+"""Mixed precision of SCR's torch work (the encoder, the head's training and prediction).
+
+``scr.autocast`` / ``scr.buffer.autocast``: true forces mixed precision, false turns it off, unset
+(None, the default) chooses by the hardware: float16 on CUDA; bfloat16 on a CPU that computes it
+natively (AVX512-BF16 or AMX), float32 on any other CPU. Emulated bfloat16 is far slower than
+float32: measured on a 2-vCPU AMD EPYC (Zen 3, AVX2 only, one thread), XFeat at 640x480 took
+1.77 s in bfloat16 against 0.074 s in float32 and a head step of 5120 pixels 5.6 s against 0.34 s
+(`benchmarks/bench_precision.py`); on the Xeon with AMX the project measured before, bfloat16 is
+the fast one.
+"""
+from __future__ import annotations
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 in hardware (AVX512-BF16 or AMX tiles)."""
+    import torch
+
+    cpu = torch.cpu
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, name)()) for name in checks if hasattr(cpu, name))
+
+
+def amp_dtype(device, autocast: bool | None):
+    """The torch dtype autocast uses for ``device`` (``"cpu"``, ``"cuda[:N]"``, ``"mps"`` or a
+    ``torch.device``), or None for plain float32. ``autocast``: True, False, or None (auto, above)."""
+    import torch
+
+    if autocast is False:
+        return None
+    kind = str(device).split(":")[0]
+    if kind == "cuda":
+        return torch.float16
+    if kind == "cpu":
+        return torch.bfloat16 if (autocast or cpu_has_native_bf16()) else None
+    return torch.bfloat16 if autocast else None  # mps: the CPU autocast of before only when asked for
+
+
+def describe(device, autocast: bool | None) -> str:
+    """One line for the logs: which precision the run computes in, and why."""
+    dtype = amp_dtype(device, autocast)
+    name = "float32" if dtype is None else str(dtype).replace("torch.", "")
+    if autocast is None and str(device).split(":")[0] == "cpu":
+        why = ("this CPU computes bfloat16 natively" if dtype is not None else
+               "this CPU has no native bfloat16 (emulated, it is ~20x slower than float32)")
+        return f"precision: {name} ({why}; scr.autocast = true / false forces it)"
+    return f"precision: {name}"

@@ -1,0 +1,64 @@
+"""Mixed precision by the hardware (pipeline/scr/precision.py): scr.autocast unset computes in
+bfloat16 only on a CPU that has it natively, because emulated bfloat16 is 16-24x slower than float32
+(benchmarks/bench_precision.py on an AVX2 EPYC). No GPU here: the CUDA answers are the dtype alone."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.core.config import build_config, schema_default
+from pipeline.core.errors import ConfigError
+from pipeline.scr.buffer import BufferConfig
+from pipeline.scr.encoder import encode, load_encoder
+from pipeline.scr.precision import amp_dtype, cpu_has_native_bf16, describe
+from pipeline.scr.train import SCRConfig
+
+
+def _cpuinfo_flags() -> set[str] | None:
+    info = Path("/proc/cpuinfo")
+    if not info.is_file():
+        return None
+    line = next((ln for ln in info.read_text().splitlines() if ln.startswith("flags")), None)
+    return set(line.split(":", 1)[1].split()) if line else None
+
+
+def test_native_bfloat16_is_read_from_the_cpu_as_the_kernel_reports_it():
+    flags = _cpuinfo_flags()
+    if flags is None:
+        pytest.skip("no /proc/cpuinfo flags on this system to compare with")
+    assert cpu_has_native_bf16() == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
+
+
+def test_explicit_settings_win_and_unset_follows_the_hardware():
+    assert amp_dtype("cpu", False) is None and amp_dtype("cuda:1", False) is None
+    assert amp_dtype("cpu", True) is torch.bfloat16
+    assert amp_dtype("cuda", None) is torch.float16 and amp_dtype(torch.device("cuda", 0), True) is torch.float16
+    assert amp_dtype(torch.device("cpu"), None) is (torch.bfloat16 if cpu_has_native_bf16() else None)
+    assert amp_dtype("mps", None) is None
+    line = describe("cpu", None)
+    assert ("bfloat16" if cpu_has_native_bf16() else "float32") in line and "scr.autocast" in line
+    assert describe("cpu", False) == "precision: float32"
+
+
+def test_the_keys_default_to_the_hardware_and_take_true_false_or_null():
+    assert schema_default("scr.autocast") is None and schema_default("scr.buffer.autocast") is None
+    assert SCRConfig().autocast is None and BufferConfig().autocast is None
+    cfg = build_config(overrides=["scr.autocast=false", "scr.buffer.autocast=true"])
+    assert cfg["scr"]["autocast"] is False and cfg["scr"]["buffer"]["autocast"] is True
+    assert "autocast" not in build_config()["scr"]  # optional: unset is not written into config.json
+    with pytest.raises(ConfigError, match=re.escape("scr.autocast")):
+        build_config(overrides=["scr.autocast=fast"])
+
+
+def test_unset_encodes_exactly_as_the_precision_it_picks():
+    enc = load_encoder("xfeat")
+    gray = np.random.default_rng(1).random((64, 96), dtype=np.float32)
+    auto = encode(enc, gray, autocast=None)
+    picked = encode(enc, gray, autocast=cpu_has_native_bf16())
+    assert torch.equal(auto, picked)
+    if not cpu_has_native_bf16():  # float32 here: the reference model's features, not bfloat16's
+        assert not torch.equal(auto, encode(enc, gray, autocast=True))
