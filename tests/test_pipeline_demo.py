@@ -89,6 +89,8 @@ def test_novel_view_exrs_carry_render_depth_and_poi_layers(demo):
     assert len(kept) and len(rejected) and np.median(kept) < np.median(rejected)
     train = manifest(ws)["train"]["summary"]
     assert train["mode"] == "poi" and 0 <= train["poi_fraction"] <= 1 and train["gate_opened_at"] is not None
+    from pipeline.scr.precision import precision_name  # what this CPU computes in (tests/test_precision.py)
+    assert train["precision"] == precision_name("cpu", None)
 
 
 def test_report_localisation_and_plots(demo):

@@ -14,7 +14,7 @@ from pipeline.core.config import build_config, schema_default
 from pipeline.core.errors import ConfigError
 from pipeline.scr.buffer import BufferConfig
 from pipeline.scr.encoder import encode, load_encoder
-from pipeline.scr.precision import amp_dtype, cpu_has_native_bf16, describe
+from pipeline.scr.precision import amp_dtype, cpu_has_native_bf16, describe, precision_name
 from pipeline.scr.train import SCRConfig
 
 
@@ -41,7 +41,8 @@ def test_explicit_settings_win_and_unset_follows_the_hardware():
     assert amp_dtype("mps", None) is None
     line = describe("cpu", None)
     assert ("bfloat16" if cpu_has_native_bf16() else "float32") in line and "scr.autocast" in line
-    assert describe("cpu", False) == "precision: float32"
+    assert describe("cpu", False) == "precision: float32" and precision_name("cuda", None) == "float16"
+    assert precision_name("cpu", True) == "bfloat16" and precision_name("cpu", False) == "float32"
 
 
 def test_the_keys_default_to_the_hardware_and_take_true_false_or_null():

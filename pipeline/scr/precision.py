@@ -35,10 +35,16 @@ def amp_dtype(device, autocast: bool | None):
     return torch.bfloat16 if autocast else None  # mps: the CPU autocast of before only when asked for
 
 
+def precision_name(device, autocast: bool | None) -> str:
+    """``"float32"``, ``"bfloat16"`` or ``"float16"``: what :func:`amp_dtype` picks, as text."""
+    dtype = amp_dtype(device, autocast)
+    return "float32" if dtype is None else str(dtype).replace("torch.", "")
+
+
 def describe(device, autocast: bool | None) -> str:
     """One line for the logs: which precision the run computes in, and why."""
     dtype = amp_dtype(device, autocast)
-    name = "float32" if dtype is None else str(dtype).replace("torch.", "")
+    name = precision_name(device, autocast)
     if autocast is None and str(device).split(":")[0] == "cpu":
         why = ("this CPU computes bfloat16 natively" if dtype is not None else
                "this CPU has no native bfloat16 (emulated, it is ~20x slower than float32)")

@@ -16,6 +16,7 @@ from ..core.config import DEFAULTS
 from ..core.depth import registered_depths
 from ..core.errors import StageError
 from ..runner.workspace import Workspace, write_json_atomic
+from ..scr.precision import precision_name
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
 
 # scr-section keys the stage reads itself: export_layers (write the PoI layers into the EXRs) and
@@ -111,6 +112,7 @@ def job(ctx: StageContext) -> dict:
     return {"iterations": result.iterations, "poi_kept": result.poi_kept, "novel_total": result.novel_total,
             "poi_fraction": result.poi_fraction, "gate_opened_at": result.gate_opened_at,
             "seconds": result.seconds, "mode": sc.get("mode"),
+            "precision": precision_name(sc.get("device", "cpu"), sc.get("autocast")),
             "final_loss": result.history[-1]["loss"] if result.history else None}
 
 
