@@ -14,7 +14,7 @@ from pipeline.core.config import build_config, schema_default
 from pipeline.core.errors import ConfigError
 from pipeline.scr.buffer import BufferConfig
 from pipeline.scr.encoder import encode, load_encoder
-from pipeline.scr.precision import amp_dtype, cpu_has_native_bf16, describe, precision_name
+from pipeline.scr.precision import amp_dtype, autocast_context, cpu_has_native_bf16, describe, precision_name
 from pipeline.scr.train import SCRConfig
 
 
@@ -41,8 +41,22 @@ def test_explicit_settings_win_and_unset_follows_the_hardware():
     assert amp_dtype("mps", None) is None
     line = describe("cpu", None)
     assert ("bfloat16" if cpu_has_native_bf16() else "float32") in line and "scr.autocast" in line
+    assert "chosen by the hardware" in line and line.count("(") == 1
     assert describe("cpu", False) == "precision: float32" and precision_name("cuda", None) == "float16"
     assert precision_name("cpu", True) == "bfloat16" and precision_name("cpu", False) == "float32"
+
+
+def test_the_autocast_context_computes_in_the_picked_precision():
+    x = torch.randn(8, 16)
+    w = torch.randn(16, 4)
+    with autocast_context("cpu", True):
+        assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") is torch.bfloat16
+        assert (x @ w).dtype is torch.bfloat16
+    with autocast_context("cpu", False):
+        assert not torch.is_autocast_enabled("cpu") and (x @ w).dtype is torch.float32
+    with autocast_context(torch.device("cpu"), None):
+        assert torch.is_autocast_enabled("cpu") is cpu_has_native_bf16()
+        assert (x @ w).dtype is (torch.bfloat16 if cpu_has_native_bf16() else torch.float32)
 
 
 def test_the_keys_default_to_the_hardware_and_take_true_false_or_null():

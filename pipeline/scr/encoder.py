@@ -179,7 +179,7 @@ def resize_for_encoder(image: np.ndarray, camera: PinholeCamera, height: int, so
 def encode(encoder, gray: np.ndarray, device: str = "cpu", autocast: bool | None = None, source: str = "image"):
     """Dense features ``(C, H/8, W/8)`` float32 of one grayscale image (H, W multiples of 8).
     ``autocast``: mixed precision; None chooses by the hardware (:mod:`.precision`)."""
-    from .precision import amp_dtype
+    from .precision import autocast_context
 
     torch = _torch()
     g = np.asarray(gray, dtype=np.float32)
@@ -188,9 +188,7 @@ def encode(encoder, gray: np.ndarray, device: str = "cpu", autocast: bool | None
     if not np.all(np.isfinite(g)):
         raise InputError(source, "image contains NaN or infinite values")
     x = torch.from_numpy(np.ascontiguousarray(g))[None, None].to(device)
-    dev_type = "cuda" if str(device).startswith("cuda") else "cpu"
-    dtype = amp_dtype(device, autocast)
-    with torch.inference_mode(), torch.autocast(dev_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+    with torch.inference_mode(), autocast_context(device, autocast):
         f = encoder(x)[0]
     f = f.float()
     if not torch.isfinite(f).all():

@@ -22,7 +22,7 @@ import torch
 
 from ..core.camera import PinholeCamera, camera_to_world_matrix
 from .encoder import cell_centres, encode, resize_for_encoder
-from .precision import amp_dtype
+from .precision import autocast_context
 from ..core.errors import InputError
 
 SOLVERS = ("cv2", "poselib")
@@ -50,9 +50,7 @@ def predict_correspondences(head, encoder, rgb, camera: PinholeCamera, image_hei
     ``autocast``: mixed precision; None chooses by the hardware (:mod:`.precision`)."""
     gray, cam = resize_for_encoder(rgb, camera, image_height, source=source)
     f = encode(encoder, gray, device, autocast, source=source)
-    dtype = amp_dtype(device, autocast)
-    with torch.autocast("cuda" if str(device).startswith("cuda") else "cpu",
-                        dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+    with autocast_context(device, autocast):
         coords = head.predict_dense(f)
     coords = coords.float().cpu().numpy().reshape(-1, 3).astype(np.float64)
     pix = cell_centres(f.shape[1], f.shape[2]).reshape(-1, 2)

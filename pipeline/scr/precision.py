@@ -35,6 +35,16 @@ def amp_dtype(device, autocast: bool | None):
     return torch.bfloat16 if autocast else None  # mps: the CPU autocast of before only when asked for
 
 
+def autocast_context(device, autocast: bool | None):
+    """The ``torch.autocast`` context for ``device`` at the precision :func:`amp_dtype` picks
+    (disabled, plain float32, where it picks none). Every SCR forward pass runs under it."""
+    import torch
+
+    dtype = amp_dtype(device, autocast)
+    kind = "cuda" if str(device).startswith("cuda") else "cpu"
+    return torch.autocast(kind, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+
 def precision_name(device, autocast: bool | None) -> str:
     """``"float32"``, ``"bfloat16"`` or ``"float16"``: what :func:`amp_dtype` picks, as text."""
     dtype = amp_dtype(device, autocast)
@@ -43,10 +53,9 @@ def precision_name(device, autocast: bool | None) -> str:
 
 def describe(device, autocast: bool | None) -> str:
     """One line for the logs: which precision the run computes in, and why."""
-    dtype = amp_dtype(device, autocast)
     name = precision_name(device, autocast)
     if autocast is None and str(device).split(":")[0] == "cpu":
-        why = ("this CPU computes bfloat16 natively" if dtype is not None else
-               "this CPU has no native bfloat16 (emulated, it is ~20x slower than float32)")
-        return f"precision: {name} ({why}; scr.autocast = true / false forces it)"
+        why = ("this CPU computes bfloat16 natively" if name == "bfloat16" else
+               "this CPU has no native bfloat16, and emulated it is ~20x slower than float32")
+        return f"precision: {name}, chosen by the hardware: {why} (scr.autocast = true / false forces it)"
     return f"precision: {name}"

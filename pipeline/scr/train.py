@@ -27,7 +27,7 @@ from .poi_filter import MODES, PoIFilter
 from .buffer import BufferConfig, FeatureBuffer, ViewImage, build_buffer, resolved_passes
 from .head import SCRHead, head_state
 from .loss import ace_loss, circle_tau, novel_weight, reprojection
-from .precision import amp_dtype, describe
+from .precision import amp_dtype, autocast_context, describe
 
 
 def _d(name: str):
@@ -245,7 +245,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         mine = batch[rank * share:(rank + 1) * share]
         fr = frames[mine]
         x = feats[mine].to(device).float()
-        with torch.autocast(dev_type, dtype=amp or torch.bfloat16, enabled=amp is not None):
+        with autocast_context(device, cfg.autocast):
             coords = model(x)
         novel = buffer.is_novel[mine].to(device)
         w_novel = novel_weight(it, N, cfg.w_max, cfg.w_min)
