@@ -98,6 +98,47 @@ def test_an_input_file_edited_in_place_reruns_the_stage(tmp_path):
     assert calls == ["a", "a"]
 
 
+def test_the_same_input_files_elsewhere_are_the_same_inputs(tmp_path):
+    """A clone whose .venv (the demo's photographs) sits elsewhere, or a dataset moved: the files
+    are keyed by their place in their common folder, so nothing reruns and the output key (which
+    the stages downstream compare) is unchanged; an edit in the new place still reruns."""
+    import shutil
+
+    from pipeline.stages.base import relative_inputs
+
+    first = tmp_path / "clone_a" / ".venv" / "world"
+    (first / "sub").mkdir(parents=True)
+    (first / "forest.exr").write_bytes(b"forest" * 100)
+    (first / "sub" / "city.exr").write_bytes(b"city" * 100)
+    second = tmp_path / "elsewhere" / "venv2" / "world"
+    shutil.copytree(first, second)
+    where = {"folder": first}
+    calls = []
+    a = _stage("a", calls, inputs=lambda ctx: sorted(p for p in where["folder"].rglob("*") if p.is_file()))
+    b = _stage("b", calls, depends=("a",), sections=())
+    reg = {"a": a, "b": b}
+    ctx = _ctx(tmp_path / "ws")
+    run_stage(ctx, a, registry=reg)
+    run_stage(ctx, b, registry=reg)
+    key = ctx.ws.stage_entry("a")["output_key"]
+    recorded = ctx.ws.stage_entry("a")["inputs"]
+    assert set(relative_inputs(recorded)) == {"forest.exr", "sub/city.exr"}
+    where["folder"] = second
+    assert why_not_current(ctx, a) is None
+    # run anyway (as a re-run from the other clone would): same output key, b stays current
+    assert not run_stage(ctx, a, registry=reg, force=True).skipped
+    assert ctx.ws.stage_entry("a")["output_key"] == key
+    assert why_not_current(ctx, b) is None and run_stage(ctx, b, registry=reg).skipped
+    assert calls == ["a", "b", "a"]
+    # an edit in the new place is a change, named where the file is now
+    (second / "sub" / "city.exr").write_bytes(b"town" * 100)
+    assert why_not_current(ctx, a) == f"its input {(second / 'sub' / 'city.exr').resolve()} changed"
+    (second / "sub" / "city.exr").unlink()
+    assert why_not_current(ctx, a) == "its input sub/city.exr changed"
+    # a lone file is keyed by its name, whichever folder holds it
+    assert relative_inputs({"/x/y/cameras.txt": [3, "ab"]}) == relative_inputs({"/z/cameras.txt": [3, "ab"]})
+
+
 def test_a_stage_refuses_to_run_while_a_stage_it_reads_is_not_current(tmp_path):
     calls = []
     a = _stage("a", calls)

@@ -5,7 +5,10 @@ A stage is current only when all of this holds, else it runs (and says why):
   one ``failed``);
 - its settings (the config sections it reads), the files it reads from outside the workspace
   (a COLMAP model, the photos, a .ply to import: content hash for small files, size + mtime for
-  large ones) and the output keys of the stages it depends on are what they were then;
+  large ones) and the output keys of the stages it depends on are what they were then; the
+  files are compared by their place in their common folder, not by absolute path, so the same
+  files somewhere else (a clone whose .venv, holding the demo's photographs, sits elsewhere; a
+  dataset moved with its workspace) are the same inputs;
 - its outputs exist and are as it wrote them (an output edited in place makes it run again).
 
 A stage's *output key* (in the manifest) is the fingerprint of what it ran with plus what it wrote:
@@ -18,6 +21,7 @@ of module globals.
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -119,7 +123,24 @@ def file_signature(path) -> list | None:
 
 
 def input_signatures(paths) -> dict:
+    """``{absolute path: file_signature}`` of a stage's input files (what the manifest records)."""
     return {str(Path(p).resolve()): file_signature(p) for p in sorted({str(p) for p in paths})}
+
+
+def relative_inputs(signatures: dict) -> dict:
+    """The path-free form of :func:`input_signatures`: each file keyed by its path relative to the
+    files' common folder (a lone file: its name). Two sets of input files are the same inputs when
+    this is equal, wherever they sit; the stage's fingerprint, and so its output key, uses it."""
+    if not signatures:
+        return {}
+    paths = sorted(signatures)
+    try:
+        root = os.path.commonpath(paths) if len(paths) > 1 else os.path.dirname(paths[0])
+    except ValueError:  # on two Windows drives: no common folder, the paths stay as they are
+        return {p: signatures[p] for p in paths}
+    if root in signatures:  # the common path is one of the files (a file and a folder named like it)
+        root = os.path.dirname(root)
+    return {Path(os.path.relpath(p, root)).as_posix(): signatures[p] for p in paths}
 
 
 # ------------------------------------------------------------------------------- currency
@@ -137,7 +158,8 @@ def stage_inputs(ctx: StageContext, stage: Stage) -> dict:
 
 
 def stage_fingerprint(ctx: StageContext, stage: Stage) -> str:
-    return fingerprint(stage.name, stage_settings(stage, ctx.config), upstream_keys(ctx, stage), stage_inputs(ctx, stage))
+    return fingerprint(stage.name, stage_settings(stage, ctx.config), upstream_keys(ctx, stage),
+                       relative_inputs(stage_inputs(ctx, stage)))
 
 
 def output_signatures(ws: Workspace, outputs) -> dict:
@@ -182,11 +204,12 @@ def why_not_current(ctx: StageContext, stage: Stage) -> str | None:
         if upstream.get(d) != key:
             return f"the '{d}' stage it reads from has new results"
     inputs = stage_inputs(ctx, stage)
-    old_inputs = entry.get("inputs") or {}
-    changed = [p for p in sorted(set(inputs) | set(old_inputs)) if inputs.get(p) != old_inputs.get(p)]
+    new, old = relative_inputs(inputs), relative_inputs(entry.get("inputs") or {})
+    changed = [p for p in sorted(set(new) | set(old)) if new.get(p) != old.get(p)]
     if changed:
         more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
-        return f"its input {changed[0]}{more} changed"
+        where = {rel: p for rel, p in zip(new, sorted(inputs))}  # name it where it is now, if it still is
+        return f"its input {where.get(changed[0], changed[0])}{more} changed"
     return None
 
 
