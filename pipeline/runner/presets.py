@@ -21,11 +21,17 @@
 # rounding alone), 12 cm off the mapping path (demo.query_offset). With 96 or 48 mapping views
 # base localised the off-path queries as well as poi (2.37 / 2.62 cm against 2.30 / 2.65, seed 0);
 # with 24, seed 0: poi 3.15 cm against base 3.83 cm (README, "The demo room").
+# Since 2026-12-18: scr.w_min = 1. Held until the gate (~56 % of the run), the kept novel pixels
+# entered with the default decay half spent (0.44 -> 0.01). At full weight, five float32 seeds on
+# the EPYC: poi 3.01 +- 0.30 cm against 3.22 +- 0.60 with the decay, base 3.33 +- 0.43 cm;
+# poi - base +0.05, +0.02, -0.69, -0.85, -0.11 cm (p = 0.17) where the decay gave +0.81 and +0.43 on
+# two seeds (benchmarks/results/demo_sparse_wmin1_epyc_float32.json). Measured on this preset only:
+# the pipeline's default stays the paper's 0.01.
 DEMO = {"scene": {"source": "demo"}, "demo": {"n_mapping": 24, "n_query": 16, "query_offset": 0.12},
         "gaussians": {"iterations": 500, "max_gaussians": 10000, "depth_weight": 1.0},
         "novel": {"count": 96},
         "render": {"refiner": "warp"},
-        "scr": {"iterations": 6000, "depth_weight": 1.0, "hold_novel_until_gate": True,
+        "scr": {"iterations": 6000, "depth_weight": 1.0, "hold_novel_until_gate": True, "w_min": 1.0,
                 "buffer": {"image_height": 480}}}
 # Reduced sizes for CI and quick looks (--small): they exercise every stage, not the accuracy (at
 # 96 x 72 SCR has 12 x 9 feature cells per image: the queries are metres off; 160 x 120 with 24
@@ -38,7 +44,7 @@ SMALL_DEMO = {
     "render": {"refiner": "warp"},
     "scr": {"iterations": 300, "head_width": 128, "buffer": {"samples_per_image": 512, "image_height": 72},
             "depth_weight": 1.0,
-            "hold_novel_until_gate": True},
+            "hold_novel_until_gate": True, "w_min": 1.0},
 }
 # The SCR modes the demo trains and evaluates beside the default mode, on the same capture and
 # novel views (compare/<mode>/); the report puts them side by side.
