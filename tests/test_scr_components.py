@@ -229,6 +229,10 @@ def test_schedules():
     assert circle_tau(50, 100) == pytest.approx((math.sqrt(0.75)) * 50 + 1)  # slow start: a circle arc
     assert novel_weight(0, 10) == 1.0 and novel_weight(10, 10) == pytest.approx(0.01)
     assert novel_weight(5, 10) == pytest.approx(1 - 0.5 * 0.99)
+    # scr.w_decay_from = "gate": w_max until the gate (iteration 4 of 10), then linear to w_min at the end
+    assert [novel_weight(i, 10, 1.0, 0.01, start=4) for i in (0, 4)] == [1.0, 1.0]
+    assert novel_weight(7, 10, 1.0, 0.01, start=4) == pytest.approx(1 - 0.5 * 0.99)
+    assert novel_weight(10, 10, 1.0, 0.01, start=4) == pytest.approx(0.01)
 
 
 # ------------------------------------------------------------------ augmentation and buffer

@@ -102,6 +102,34 @@ def test_held_novel_pixels_wait_for_the_gate(tiny_scene):
     assert plain[0] > 0
 
 
+def test_decay_from_the_gate_reaches_training(tiny_scene):
+    """scr.w_decay_from = "gate": the novel weight's decay starts where the gate opened (poi), so the
+    trained head differs from the paper's decay over the run; modes without a gate train as before."""
+    from pipeline.scr.poi_filter import PoIFilter
+    from pipeline.scr.train import decay_start
+
+    cfg = SCRConfig.from_dict({"mode": "poi", "w_decay_from": "gate", "iterations": 20})
+    filt = PoIFilter(torch.tensor([False, True]), "poi", warmup=21)  # the gate shut: "not yet" = N + 1
+    assert [decay_start(cfg, filt, it) for it in (0, 7)] == [0, 7]  # shut: start = now, the weight is w_max
+    filt.warmup = 9  # opened at 9
+    assert [decay_start(cfg, filt, it) for it in (9, 15)] == [9, 9]
+    assert decay_start(SCRConfig.from_dict({"mode": "poi", "iterations": 20}), filt, 15) == 0  # default: start
+    with pytest.raises(Exception, match="w_decay_from"):
+        SCRConfig.from_dict({"w_decay_from": "middle"})
+
+    mapping, novel = tiny_scene
+    poi = dict(TINY, mode="poi", iterations=20, warmup_fraction=0.25, tau_r=1e6, hold_novel_until_gate=True)
+    run = train_scr(poi, mapping, novel)
+    gated = train_scr(dict(poi, w_decay_from="gate"), mapping, novel)
+    assert gated.gate_opened_at == run.gate_opened_at is not None
+    diff = [not torch.equal(v, gated.head.state_dict()[k]) for k, v in run.head.state_dict().items()]
+    assert any(diff)  # after the gate the novel pixels weigh more: another head
+    base = dict(TINY, mode="base", iterations=12)
+    a, b = train_scr(base, mapping, novel), train_scr(dict(base, w_decay_from="gate"), mapping, novel)
+    for k, v in a.head.state_dict().items():
+        assert torch.equal(v, b.head.state_dict()[k]), k
+
+
 def test_bad_config_and_missing_novel_views(tiny_scene):
     mapping, _ = tiny_scene
     with pytest.raises(InputError, match="unknown settings.*head_depth"):

@@ -151,6 +151,9 @@ SCHEMA: dict[str, Key] = {
     "scr.tau_end": Key(float, 1.0, "... falling to tau_end px at the end", gt=0, optional=True),
     "scr.w_max": Key(float, 1.0, "novel pixels' loss weight at the start (PoI's linear decay)", min=0, optional=True),
     "scr.w_min": Key(float, 0.01, "novel pixels' loss weight at the end", min=0, optional=True),
+    "scr.w_decay_from": Key(str, "start", "where the novel weight's linear decay w_max -> w_min begins: start (the "
+                            "paper's: the run's first iteration) or gate (poi: the iteration the PoI gate opens; "
+                            "w_max until then; other modes: as start)", choices=("start", "gate"), optional=True),
     "scr.tau_r": Key(float, 10.0, "PoI: reprojection error (px) below which a novel pixel is kept; the gate opens "
                      "when the mapping pixels' median error is below it", gt=0, optional=True),
     "scr.warmup_fraction": Key(float, 0.3, "PoI gate: opens at the first iteration past this share of the run at "

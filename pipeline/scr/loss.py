@@ -26,9 +26,11 @@ def circle_tau(iteration: int, total: int, start: float = _TAU_START, end: float
     return (1.0 - w) * start + end
 
 
-def novel_weight(iteration: int, total: int, w_max: float = _W_MAX, w_min: float = _W_MIN) -> float:
-    """PoI's linear decay of the novel-pixel loss weight, ``w_max`` -> ``w_min``."""
-    frac = min(max(iteration / max(total, 1), 0.0), 1.0)
+def novel_weight(iteration: int, total: int, w_max: float = _W_MAX, w_min: float = _W_MIN, start: int = 0) -> float:
+    """PoI's linear decay of the novel-pixel loss weight, ``w_max`` at ``start`` (0: the paper's, the
+    run's first iteration; ``scr.w_decay_from = "gate"``: the iteration the PoI gate opened) ->
+    ``w_min`` at ``total``; ``w_max`` before ``start``."""
+    frac = min(max((iteration - start) / max(total - start, 1), 0.0), 1.0)
     return w_max - frac * (w_max - w_min)
 
 

@@ -53,6 +53,7 @@ class SCRConfig:
     tau_end: float = _d("tau_end")
     w_max: float = _d("w_max")
     w_min: float = _d("w_min")
+    w_decay_from: str = _d("w_decay_from")
     tau_r: float = _d("tau_r")
     # The gate opens at the first iteration past warmup_fraction * iterations at which the mapping
     # pixels' median reprojection error (running average over batches) is below tau_r: before that
@@ -134,7 +135,18 @@ def _config_key(cfg: SCRConfig, names) -> str:
         d.pop(k)
     if not d.get("depth_weight"):
         d.pop("depth_weight", None)  # the RGB-only runs keep the buffers and checkpoints they had
+    if d.get("w_decay_from") == "start":
+        d.pop("w_decay_from")  # so do the runs of the paper's decay, from before the option
     return hashlib.sha256(json.dumps([d, list(names)], sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def decay_start(cfg: SCRConfig, filt: PoIFilter, iteration: int) -> int:
+    """The iteration the novel weight's decay starts from (loss.novel_weight's ``start``): 0, or with
+    ``w_decay_from = "gate"`` in poi mode the gate's opening (``iteration`` itself while it is shut,
+    so the weight stays ``w_max``)."""
+    if cfg.w_decay_from != "gate" or not filt.filtering:
+        return 0
+    return min(filt.warmup, iteration)
 
 
 def _dist():
@@ -248,7 +260,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         with autocast_context(device, cfg.autocast):
             coords = model(x)
         novel = buffer.is_novel[mine].to(device)
-        w_novel = novel_weight(it, N, cfg.w_max, cfg.w_min)
+        w_novel = novel_weight(it, N, cfg.w_max, cfg.w_min, decay_start(cfg, filt, it))
         weights = torch.where(novel, torch.full_like(novel, w_novel, dtype=torch.float32),
                               torch.ones_like(novel, dtype=torch.float32))
         loss, err, valid = ace_loss(coords.float(), pixels[mine].to(device), K[fr].to(device), R[fr].to(device),
