@@ -2,7 +2,8 @@
 
 ``pipeline/run.py demo`` in a subprocess: Cycles renders of the photo-textured room, the cheap
 depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it
-(480-px working height, 6000 iterations each, side by side on one thread each), and the report.
+(480-px working height, 6000 iterations each; their common part up to the PoI gate trained once
+with both threads, then side by side on one thread each), and the report.
 About 9 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of the preset
 (24 mapping views, 16 queries off the path): poi 2.8-4.1 cm / 1.2-1.3 deg median and 81-100 % of the
 16 queries within 10 cm / 5 deg; base 3.6-3.8 cm (benchmarks/results/demo_sparse_seeds.json). The
@@ -36,6 +37,8 @@ def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
     assert base["median_translation_cm"] < 8.0, base  # base is trained and evaluated on the same capture
     train = json.loads((ws / "manifest.json").read_text())["stages"]["train"]["summary"]
     assert 0.02 < train["poi_fraction"] < 0.6, train  # the filter kept some novel cells, not all
+    # base went on from the poi run's state at its gate (the common part trained once)
+    assert json.loads((ws / "compare" / "base" / "fork.json").read_text())["forked_at"] == train["gate_opened_at"] + 1
     report = (ws / "report" / "report.md").read_text()
     for label, s in (("poi (default)", poi), ("base", base)):
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))

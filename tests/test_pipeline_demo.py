@@ -141,15 +141,24 @@ def test_report_puts_base_and_the_default_mode_side_by_side(demo):
 
 
 def test_demo_trains_both_modes_at_once_on_a_share_of_the_threads(demo):
-    """The demo's own SCR training and base's run side by side (their train stages overlap in
-    time), each job with half of scr.threads (2 -> 1); the share is not in config.json, so the
-    workspace stays what `all` with the same config computes (the batch test checks it reruns nothing)."""
+    """The demo's poi run holds its novel pixels until the gate, so up to there it is base's own
+    computation: it trains that part alone with every thread (scr.threads, 2), hands base its state
+    at the gate (compare/base/fork.json, base's checkpoint), and from there the two train side by
+    side (their train stages overlap in time), base with half of the threads. The shares are not
+    in config.json, so the workspace stays what `all` with the same config computes (the batch test
+    checks it reruns nothing). That the fork is base's own run bit for bit: tests/test_scr_train.py."""
     ws, _ = demo
     own, base = manifest(ws)["train"], manifest(ws / "compare" / "base")["train"]
-    assert own["started"] < base["finished"] and base["started"] < own["finished"], (own, base)
-    for w in (ws, ws / "compare" / "base"):
+    assert own["started"] < base["started"] < own["finished"] and base["started"] < own["finished"], (own, base)
+    gate = own["summary"]["gate_opened_at"]
+    assert gate is not None
+    assert json.loads((ws / "compare" / "base" / "fork.json").read_text()) == {"forked_at": gate + 1, "reason": ""}
+    assert f"base mode forked at iteration {gate + 1}" in (ws / "jobs" / "train" / "log.txt").read_text()
+    assert f"resumed from iteration {gate + 1}" in (ws / "compare" / "base" / "jobs" / "train" / "log.txt").read_text()
+    assert base["summary"]["iterations"] == own["summary"]["iterations"]
+    for w, threads in ((ws, 2), (ws / "compare" / "base", 1)):
         job = json.loads((w / "jobs" / "train" / "job.json").read_text())
-        assert job["params"]["config"]["scr"]["threads"] == 1
+        assert job["params"]["config"]["scr"]["threads"] == threads
         assert "threads" not in json.loads((w / "config.json").read_text())["scr"]
 
 

@@ -130,6 +130,59 @@ def test_decay_from_the_gate_reaches_training(tiny_scene):
         assert torch.equal(v, b.head.state_dict()[k]), k
 
 
+def test_base_fork_at_the_gate_equals_a_base_run_from_the_start(tiny_scene, tmp_path):
+    """BaseFork: a poi run that holds its novel pixels trains as base mode up to its gate, so the
+    state it hands over there is base's own: base resumes from it (its key's checkpoint) and ends
+    bit-identical to a base run from the first iteration, history included (one thread throughout:
+    thread counts may change float rounding). Where no fork is possible the signal says why."""
+    import json as _json
+
+    from pipeline.scr.train import BaseFork
+
+    mapping, novel = tiny_scene
+    poi = dict(TINY, mode="poi", iterations=20, warmup_fraction=0.25, tau_r=1e6, hold_novel_until_gate=True)
+    fork = BaseFork(tmp_path / "base", tmp_path / "fork.json", threads_after=1)
+    rep = Reporter(tmp_path / "poi")
+    forked = train_scr(poi, mapping, novel, reporter=rep, fork=fork)
+    gate = forked.gate_opened_at
+    assert gate is not None and 0 < gate < 19
+    assert _json.loads(fork.signal.read_text()) == {"forked_at": gate + 1, "reason": ""}
+    assert [p.name for p in fork.workdir.glob("checkpoint-*.pt")] and any("forked at" in m for m in rep.messages)
+    plain = train_scr(poi, mapping, novel)  # the fork does not change the poi run
+    for k, v in plain.head.state_dict().items():
+        assert torch.equal(v, forked.head.state_dict()[k]), k
+
+    base = dict(poi, mode="base")
+    rep_b = Reporter(fork.workdir)
+    resumed = train_scr(base, mapping, [], reporter=rep_b)
+    assert f"resumed from iteration {gate + 1}" in rep_b.messages
+    assert any(m.startswith("loaded feature buffer") for m in rep_b.messages)  # handed over, not encoded
+    scratch = train_scr(base, mapping, [], workdir=tmp_path / "scratch")
+    for k, v in scratch.head.state_dict().items():
+        assert torch.equal(v, resumed.head.state_dict()[k]), k
+    assert resumed.history == scratch.history
+    own, = (tmp_path / "scratch").glob("buffer-*.pt")
+    handed = fork.workdir / own.name  # the same key: base's own buffer file name
+    a, b = torch.load(own, weights_only=False), torch.load(handed, weights_only=False)
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], torch.Tensor):
+            assert torch.equal(a[k].nan_to_num(), b[k].nan_to_num()), k
+        else:
+            assert a[k] == b[k], k
+
+    # a base run already past the gate keeps its checkpoint; the poi run says so and keeps its threads
+    train_scr(poi, mapping, novel, fork=BaseFork(fork.workdir, fork.signal, threads_after=2))
+    assert torch.get_num_threads() == 1
+    assert _json.loads(fork.signal.read_text())["forked_at"] is None
+    assert "already" in _json.loads(fork.signal.read_text())["reason"]
+    for mode_cfg, why in ((dict(poi, hold_novel_until_gate=False), "holds the novel pixels"),
+                          (dict(poi, mode="poa"), "holds the novel pixels")):
+        train_scr(mode_cfg, mapping, novel, fork=BaseFork(tmp_path / "x", tmp_path / "no.json"))
+        assert why in _json.loads((tmp_path / "no.json").read_text())["reason"]
+        assert not (tmp_path / "x").exists() or not list((tmp_path / "x").glob("checkpoint-*"))
+
+
 def test_bad_config_and_missing_novel_views(tiny_scene):
     mapping, _ = tiny_scene
     with pytest.raises(InputError, match="unknown settings.*head_depth"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from pathlib import Path
 
 from ..core.config import deep_merge, schema_default
@@ -20,6 +21,7 @@ from .workspace import Workspace
 
 SHARED_FOLDERS = ("capture", "gaussians", "novel")
 SCR_STAGES = ("train", "evaluate")  # what each compared mode runs for itself
+FORK_SIGNAL = "fork.json"  # in compare/base/: written by the poi run when base may start (scr.train.BaseFork)
 
 
 def comparison_workspace(ws: Workspace, mode: str) -> Workspace:
@@ -70,17 +72,61 @@ def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = 
     an equal share of ``scr.threads`` (at least one). The share is in no key and not in
     config.json (threads change results by float rounding only), so the workspace stays current
     for ``all`` with the same config. On the 2-core VM two one-thread trainings side by side take
-    less wall time than two two-thread ones in turn (README, "The demo room")."""
+    less wall time than two two-thread ones in turn (README, "The demo room").
+
+    With ``base`` among the modes and a poi run that holds its novel pixels until the gate (the
+    demo), the two are the same computation up to the gate: the poi run trains that part alone
+    with every thread and hands base its state there (:class:`pipeline.scr.train.BaseFork`); base
+    then resumes from it beside the rest of the poi run, each with its share. Base's result is
+    the one it would reach on its own (tested bit for bit at equal threads)."""
     others = [m for m in modes if m != cfg["scr"].get("mode")]
     run_pipeline(workspace, cfg, [n for n in STAGE_NAMES if n not in SCR_STAGES + ("report",)], force=force)
     if parallel and others:
-        share = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))) // (1 + len(others)))
-        _, ran = _side_by_side(lambda: run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=share),
-                               lambda: run_comparison(workspace, cfg, others, force=force, job_threads=share))
+        threads = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))))
+        share = max(1, threads // (1 + len(others)))
+        if forks_to_base(cfg, others):
+            ran = _fork_then_side_by_side(workspace, cfg, others, force, threads, share)
+        else:
+            _, ran = _side_by_side(
+                lambda: run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=share),
+                lambda: run_comparison(workspace, cfg, others, force=force, job_threads=share))
     else:
         run_pipeline(workspace, cfg, list(SCR_STAGES), force=force)
         ran = run_comparison(workspace, cfg, others, force=force)
     run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
+
+
+def forks_to_base(cfg: dict, others) -> bool:
+    """Whether the workspace's own run can hand ``base`` (one of ``others``) its state at the gate."""
+    scr = cfg.get("scr") or {}
+    return ("base" in others and scr.get("mode", schema_default("scr.mode")) == "poi"
+            and bool(scr.get("hold_novel_until_gate", schema_default("scr.hold_novel_until_gate"))))
+
+
+def _fork_then_side_by_side(workspace, cfg: dict, others, force: bool, threads: int, share: int) -> list[str]:
+    """The own (poi) SCR stages with every thread until the poi run's gate, then the other modes
+    beside the rest of it, each with ``share`` threads; returns the modes that ran. Base starts when
+    the poi run has forked (or said why it cannot), or when the own stages have ended (their train
+    stage current, or failed)."""
+    sub = comparison_workspace(Workspace(workspace), "base")
+    signal = sub.root / FORK_SIGNAL
+    signal.unlink(missing_ok=True)
+    fork = {"workdir": str(sub.scr_dir), "signal": str(signal), "threads_after": share}
+    own_done = threading.Event()
+
+    def own():
+        try:
+            return run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=threads, scr_fork=fork)
+        finally:
+            own_done.set()
+
+    def rest():
+        while not (signal.exists() or own_done.is_set()):
+            time.sleep(0.5)
+        return run_comparison(workspace, cfg, others, force=force,
+                              job_threads=threads if own_done.is_set() else share)
+
+    return _side_by_side(own, rest)[1]
 
 
 def _side_by_side(*calls):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..core.atomic import torch_save_atomic
+from ..core.atomic import torch_save_atomic, write_json_atomic
 from ..core.config import check_value, schema_default
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
 from ..core.errors import InputError
@@ -140,6 +140,71 @@ def _config_key(cfg: SCRConfig, names) -> str:
     return hashlib.sha256(json.dumps([d, list(names)], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+@dataclass(frozen=True)
+class BaseFork:
+    """Hand-over from a poi run to a base run of the same settings at the poi run's gate.
+
+    With ``hold_novel_until_gate`` a poi run trains exactly as base mode up to its gate: it draws
+    only mapping entries, which come first in its buffer as in base's (same images, same
+    augmentation generator), from the same batch generator, and the loss never sees a novel pixel.
+    So at the iteration its gate opens the poi run holds the state a base run would have there.
+    With a fork it writes that state as the base run's own checkpoint in ``workdir`` (the base
+    run's scr/ folder: base resumes from it, bit-identical to a base run from the first iteration,
+    tests/test_scr_train.py), then ``signal`` (JSON: ``forked_at``, the iteration base resumes
+    at, or null and a ``reason``), and trains on with ``threads_after`` torch threads so that the
+    base run can take the rest of the machine. The demo trains poi and base this way: their common
+    part once, with every core (runner/compare.py).
+
+    The poi run also hands base its feature buffer (the mapping part of its own), encoded with
+    ``threads_after`` threads: the encoder's float rounding depends on the thread count (the
+    head's training does not: measured bit-identical at 1 and 2 threads on the demo's buffer), so
+    that buffer is the one base would encode on its own share, and base skips encoding it."""
+
+    workdir: Path
+    signal: Path
+    threads_after: int | None = None
+
+    def paths(self, cfg: SCRConfig, mapping_names) -> tuple[Path, Path]:
+        """The checkpoint and feature buffer of base mode with ``cfg``'s settings (its run key)."""
+        key = _config_key(dataclasses.replace(cfg, mode="base"), mapping_names)
+        return Path(self.workdir) / f"checkpoint-{key}.pt", Path(self.workdir) / f"buffer-{key}.pt"
+
+    def tell(self, forked_at: int | None, reason: str = "") -> None:
+        write_json_atomic(self.signal, {"forked_at": forked_at, "reason": reason})
+
+
+def _fork_blocker(cfg: SCRConfig, buffer: FeatureBuffer, filt: PoIFilter, start: int) -> str:
+    """Why a poi run cannot hand base its state at the gate ("" when it can)."""
+    if cfg.mode != "poi" or not cfg.hold_novel_until_gate:
+        return "only a poi run that holds the novel pixels until its gate trains as base mode does"
+    n_map, f_map = int((~buffer.is_novel).sum()), int((~buffer.frame_novel).sum())
+    if bool(buffer.is_novel[:n_map].any()) or bool(buffer.frame_novel[:f_map].any()):
+        return "the buffer's mapping entries do not come first"
+    if start > 0 and filt.warmup < start:
+        return f"resumed at iteration {start}, after the gate (iteration {filt.warmup})"
+    return ""
+
+
+def _write_fork(fork: BaseFork, path: Path, iteration: int, head, opt, sched, gen, history, mapping_median,
+                base_filter: PoIFilter, reporter) -> bool:
+    """The base run's checkpoint at ``iteration`` (unless that run is there already); True when written."""
+    if path.is_file():
+        try:
+            done = int(torch.load(path, weights_only=False)["iteration"])
+        except Exception:  # noqa: BLE001 -- a cut file is replaced
+            done = -1
+        if done >= iteration:
+            fork.tell(None, f"the base run is at iteration {done} already")
+            return False
+    torch_save_atomic({"iteration": iteration, "head": head.state_dict(), "optimizer": opt.state_dict(),
+                       "scheduler": sched.state_dict(), "generator": gen.get_state(), "filter": base_filter.state(),
+                       "history": [dict(h, poi_fraction=base_filter.poi_fraction) for h in history],
+                       "mapping_median": mapping_median}, path)
+    fork.tell(iteration)
+    reporter.log(f"base mode forked at iteration {iteration} ({path})")
+    return True
+
+
 def decay_start(cfg: SCRConfig, filt: PoIFilter, iteration: int) -> int:
     """The iteration the novel weight's decay starts from (loss.novel_weight's ``start``): 0, or with
     ``w_decay_from = "gate"`` in poi mode the gate's opening (``iteration`` itself while it is shut,
@@ -160,13 +225,15 @@ def _dist():
 
 
 def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
-              encoder=None, buffer: FeatureBuffer | None = None, observer=None, depths: dict | None = None) -> SCRResult:
+              encoder=None, buffer: FeatureBuffer | None = None, observer=None, depths: dict | None = None,
+              fork: BaseFork | None = None) -> SCRResult:
     """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
     novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
     kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
     is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
     measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py).
-    ``depths``: registered depth maps of mapping views by name, read when ``depth_weight > 0``."""
+    ``depths``: registered depth maps of mapping views by name, read when ``depth_weight > 0``.
+    ``fork``: hand a base run of the same settings this run's state at the gate (:class:`BaseFork`)."""
     cfg = config if isinstance(config, SCRConfig) else SCRConfig.from_dict(config)
     reporter = reporter or _NullReporter()
     workdir = Path(workdir) if workdir is not None else (Path(reporter.workdir) if getattr(reporter, "workdir", None) else None)
@@ -192,12 +259,16 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     if buffer is None:
         from tqdm import tqdm
 
+        if fork is not None and fork.threads_after:
+            torch.set_num_threads(max(1, int(fork.threads_after)))  # base's own buffer (BaseFork)
+
         bar = tqdm(total=len(mapping_views) * resolved_passes(cfg.buffer, len(mapping_views)) + len(novel_views), desc="encoding",
                    disable=rank != 0, leave=False)
         buffer = build_buffer(encoder, mapping_views, novel_views, cfg.buffer, seed=cfg.seed, image_root=image_root,
                               device=cfg.device, progress=lambda d, t: bar.update(1),
                               depths=depths if cfg.depth_weight > 0 else None)
         bar.close()
+        torch.set_num_threads(max(1, cfg.threads))
         if buffer_path is not None and rank == 0:
             torch_save_atomic(buffer.state(), buffer_path)
         reporter.log(f"feature buffer: {len(buffer)} entries ({int(buffer.is_novel.sum())} novel)"
@@ -229,6 +300,21 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     model = head
     if dist is not None:
         model = torch.nn.parallel.DistributedDataParallel(head)
+    fork_path = base_filter = None
+    if fork is not None and rank == 0:
+        blocker = _fork_blocker(cfg, buffer, filt, start)
+        if blocker:  # base starts now, from its first iteration: this run takes its share from here
+            fork.tell(None, blocker)
+            reporter.log(f"no base fork: {blocker}")
+            if fork.threads_after:
+                torch.set_num_threads(max(1, int(fork.threads_after)))
+        else:
+            n_map = int((~buffer.is_novel).sum())
+            fork_path, base_buffer = fork.paths(cfg, [getattr(v, "view", v).name for v in mapping_views])
+            base_filter = PoIFilter(torch.zeros(n_map, dtype=torch.bool), "base", cfg.tau_r, cfg.iterations + 1,
+                                    cfg.por_count, cfg.seed)
+            if not base_buffer.is_file():
+                torch_save_atomic(buffer.mapping_part(len(mapping_views)).state(), base_buffer)
 
     def save_checkpoint(it):
         if ckpt_path is not None and rank == 0:
@@ -250,6 +336,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         if reporter.should_stop():
             save_checkpoint(it)
             reporter.log(f"cancelled at iteration {it}; checkpoint saved")
+            if fork_path is not None:
+                fork.tell(None, f"cancelled at iteration {it}, before the gate")
             return SCRResult("cancelled", head, it, history, filt.novel_total, filt.novel_kept,
                              buffer_size=len(buffer), seconds=time.time() - t0)
         active = filt.active_indices(it)
@@ -300,8 +388,15 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
                              inlier_fraction=float((m_err < 10).float().mean()) if len(m_err) else float("nan"))
             history.append({"iteration": it + 1, **stats})
             reporter.progress(it + 1, N, **stats)
+        if fork_path is not None and filt.warmup == it:  # the gate opened at this iteration
+            if _write_fork(fork, fork_path, it + 1, head, opt, sched, gen, history, mapping_median, base_filter,
+                           reporter) and fork.threads_after:
+                torch.set_num_threads(max(1, int(fork.threads_after)))
+            fork_path = None
         if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0 and it + 1 < N:
             save_checkpoint(it + 1)
+    if fork_path is not None:
+        fork.tell(None, "the gate did not open")
     head.eval()
     exports = export_novel_views(head, encoder, buffer, filt, novel_views, cfg) if novel_views else []
     if workdir is not None and rank == 0:

@@ -82,7 +82,8 @@ def run_stage_job(params: dict, reporter) -> dict:
     stage = get_stage(params["stage"])
     if stage.job is None:
         raise StageError(f"no background part for stage {stage.name!r}")
-    ctx = StageContext(Workspace(params["workspace"]), params["config"], log=reporter.log, reporter=reporter)
+    ctx = StageContext(Workspace(params["workspace"]), params["config"], log=reporter.log, reporter=reporter,
+                       scr_fork=params.get("scr_fork"))
     result = dict(stage.job(ctx) or {})
     result["job_peak_rss_mb"] = own_peak_rss_mb()
     return result
@@ -95,16 +96,17 @@ def stage_status(workspace, cfg: dict) -> list[tuple[str, str | None]]:
 
 
 def run_pipeline(workspace, cfg: dict, stages=None, *, force: bool = False, log=None,
-                 job_threads: int | None = None) -> list[StageOutcome]:
+                 job_threads: int | None = None, scr_fork: dict | None = None) -> list[StageOutcome]:
     """Run ``stages`` (default: all, in order) in ``workspace``; current stages are skipped.
 
     The config is validated before anything is written: the workspace keeps only valid configs.
     ``job_threads``: torch threads of the stage jobs instead of ``scr.threads`` (a share of the
-    machine; in no key, see :class:`StageContext`)."""
+    machine; in no key, see :class:`StageContext`). ``scr_fork``: the train stage's hand-over to a
+    base run (:class:`pipeline.scr.train.BaseFork` as a dict; in no key)."""
     cfg = validate_config(cfg)
     ws = Workspace(workspace)
     write_json_atomic(ws.root / "config.json", cfg)
-    ctx = StageContext(ws, cfg, job_threads=job_threads)
+    ctx = StageContext(ws, cfg, job_threads=job_threads, scr_fork=scr_fork)
     if log is not None:
         ctx.log = log
     names = list(stages) if stages else STAGE_NAMES

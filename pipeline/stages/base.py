@@ -59,6 +59,10 @@ class StageContext:
     # not what it computes (threads change results by float rounding only), so it is in no key and
     # not in config.json. The demo sets it when it trains two modes side by side.
     job_threads: int | None = None
+    # The train stage of a poi run with the hold: hand a base run of the same settings its state at
+    # the gate (scr.train.BaseFork as a dict: workdir, signal, threads_after). Like job_threads it
+    # changes how the machine is shared, not what the run computes: in no key.
+    scr_fork: dict | None = None
 
     def section(self, name: str) -> dict:
         return self.config.get(name) or {}
@@ -270,6 +274,8 @@ def run_in_job(ctx: StageContext, name: str) -> dict:
     params = {"stage": name, "workspace": str(ws.root), "config": cfg}
     key = fingerprint(params)
     params["config"] = with_threads(cfg, ctx.job_threads)  # a share of the machine: the job's config, not its key
+    if ctx.scr_fork is not None:
+        params["scr_fork"] = dict(ctx.scr_fork)  # neither: how two runs share their common part
     existing = read_json(workdir / JOB_FILE) if (workdir / JOB_FILE).exists() else None
     python = _job_python(cfg)
     status = read_status(workdir) if existing is not None else None

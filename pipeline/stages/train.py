@@ -7,6 +7,8 @@ scene coordinates) into each EXR, a mask picture per view in ``novel/masks/`` an
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..core.camera import resize_nearest
@@ -91,7 +93,7 @@ def _export_layers(ws: Workspace, result, work_height: int, use_refined: bool = 
 def job(ctx: StageContext) -> dict:
     from ..core.atomic import torch_save_atomic
     from ..scr.head import head_state
-    from ..scr.train import train_scr
+    from ..scr.train import BaseFork, train_scr
 
     ws, cfg = ctx.ws, ctx.config
     capture = load_capture(ws)
@@ -102,8 +104,12 @@ def job(ctx: StageContext) -> dict:
     use_refined = bool(cfg["scr"].get("use_refined", True))
     novel = novel_view_images(ws, use_refined) if sc.get("mode", "poi") != "base" else []
     depths = registered_depths(capture, mapping) if float(sc.get("depth_weight") or 0) > 0 else None
+    fork = None
+    if ctx.scr_fork:
+        f = ctx.scr_fork
+        fork = BaseFork(Path(f["workdir"]), Path(f["signal"]), f.get("threads_after"))
     result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=ctx.reporter, image_root=capture.image_dir,
-                       depths=depths)
+                       depths=depths, fork=fork)
     if result.status == "cancelled":
         return {"status": "cancelled"}
     torch_save_atomic(head_state(result.head), ws.scr_dir / "head.pt")
