@@ -92,13 +92,19 @@ class FeatureBuffer:
     def from_state(cls, state: dict) -> "FeatureBuffer":
         return cls(**state)
 
+    def mapping_first(self) -> bool:
+        """Whether every mapping entry and frame comes before the novel ones (as :func:`build_buffer`
+        lays them out)."""
+        n, f = int((~self.is_novel).sum()), int((~self.frame_novel).sum())
+        return not (bool(self.is_novel[:n].any()) or bool(self.frame_novel[:f].any()))
+
     def mapping_part(self, n_views: int) -> "FeatureBuffer":
         """The buffer :func:`build_buffer` makes of the first ``n_views`` (the mapping views) alone:
         their entries and frames come first and draw on the generator first, so they are that
         buffer's, without the novel ones."""
-        n, f = int((~self.is_novel).sum()), int((~self.frame_novel).sum())
-        if bool(self.is_novel[:n].any()) or bool(self.frame_novel[:f].any()) or len(self.view_names) < n_views:
+        if not self.mapping_first() or len(self.view_names) < n_views:
             raise InputError("feature buffer", "its mapping entries do not come first")
+        n, f = int((~self.is_novel).sum()), int((~self.frame_novel).sum())
         return FeatureBuffer(self.features[:n].clone(), self.pixels[:n].clone(), self.frame[:n].clone(),
                              self.is_novel[:n].clone(), self.cell[:n].clone(), self.frame_K[:f].clone(),
                              self.frame_R[:f].clone(), self.frame_t[:f].clone(), self.frame_view[:f].clone(),

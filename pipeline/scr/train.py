@@ -177,12 +177,17 @@ def _fork_blocker(cfg: SCRConfig, buffer: FeatureBuffer, filt: PoIFilter, start:
     """Why a poi run cannot hand base its state at the gate ("" when it can)."""
     if cfg.mode != "poi" or not cfg.hold_novel_until_gate:
         return "only a poi run that holds the novel pixels until its gate trains as base mode does"
-    n_map, f_map = int((~buffer.is_novel).sum()), int((~buffer.frame_novel).sum())
-    if bool(buffer.is_novel[:n_map].any()) or bool(buffer.frame_novel[:f_map].any()):
+    if not buffer.mapping_first():
         return "the buffer's mapping entries do not come first"
     if start > 0 and filt.warmup < start:
         return f"resumed at iteration {start}, after the gate (iteration {filt.warmup})"
     return ""
+
+
+def _take_share(fork: BaseFork | None) -> None:
+    """Train on with the fork's share of torch threads (``BaseFork.threads_after``), if it names one."""
+    if fork is not None and fork.threads_after:
+        torch.set_num_threads(max(1, int(fork.threads_after)))
 
 
 def _write_fork(fork: BaseFork, path: Path, iteration: int, head, opt, sched, gen, history, mapping_median,
@@ -259,8 +264,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     if buffer is None:
         from tqdm import tqdm
 
-        if fork is not None and fork.threads_after:
-            torch.set_num_threads(max(1, int(fork.threads_after)))  # base's own buffer (BaseFork)
+        _take_share(fork)  # base's own buffer (BaseFork)
 
         bar = tqdm(total=len(mapping_views) * resolved_passes(cfg.buffer, len(mapping_views)) + len(novel_views), desc="encoding",
                    disable=rank != 0, leave=False)
@@ -306,8 +310,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
         if blocker:  # base starts now, from its first iteration: this run takes its share from here
             fork.tell(None, blocker)
             reporter.log(f"no base fork: {blocker}")
-            if fork.threads_after:
-                torch.set_num_threads(max(1, int(fork.threads_after)))
+            _take_share(fork)
         else:
             n_map = int((~buffer.is_novel).sum())
             fork_path, base_buffer = fork.paths(cfg, [getattr(v, "view", v).name for v in mapping_views])
@@ -390,8 +393,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
             reporter.progress(it + 1, N, **stats)
         if fork_path is not None and filt.warmup == it:  # the gate opened at this iteration
             if _write_fork(fork, fork_path, it + 1, head, opt, sched, gen, history, mapping_median, base_filter,
-                           reporter) and fork.threads_after:
-                torch.set_num_threads(max(1, int(fork.threads_after)))
+                           reporter):
+                _take_share(fork)
             fork_path = None
         if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0 and it + 1 < N:
             save_checkpoint(it + 1)
