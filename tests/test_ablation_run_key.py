@@ -112,6 +112,13 @@ def test_a_thread_share_reaches_the_training_but_not_the_run_key(tmp_path, monke
     tasks = ablation.ablation_tasks(ws, cfg, ["base", "poi"], [0], threads=1)
     assert [t.cpus for t in tasks] == [1.0, 1.0, 1.0]
     assert [t.cpus for t in ablation.ablation_tasks(ws, cfg, ["base"], [0])] == [2.0, 2.0]
+    assert [t.name for t in tasks] == ["upstream", "base_s0", "poi_s0"]  # no hold: no fork, base first
+    held = {**cfg, "scr": {**cfg["scr"], "hold_novel_until_gate": True}}
+    tasks = {t.name: t for t in ablation.ablation_tasks(ws, held, ["base", "poi", "por"], [0, 1])}
+    assert list(tasks) == ["upstream", "poi_s0", "base_s0", "por_s0", "poi_s1", "base_s1", "por_s1"]
+    assert tasks["base_s1"].needs == ("upstream", "poi_s1") and tasks["poi_s1"].args[5] is True  # poi forks base
+    assert not any(tasks[n].args[5] for n in ("base_s0", "por_s0"))
+    assert [t.args[5] for t in ablation.ablation_tasks(ws, held, ["poi", "por"], [0])[1:]] == [False, False]
 
 
 def test_a_thread_share_below_one_is_refused_before_anything_runs(tmp_path):

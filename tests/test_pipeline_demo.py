@@ -262,6 +262,14 @@ def test_ablation_modes_on_the_demo_workspace(demo):
     assert paired["base"]["mean_cm"] == pytest.approx(runs["poi_s0"]["eval"]["median_translation_cm"]
                                                       - runs["base_s0"]["eval"]["median_translation_cm"])
     assert "| poi - base | 1 |" in md
+    # the demo's poi run holds the novel pixels until its gate, so it ran first and handed base its state
+    # there: base trained only the part after it (its equality to a base run from the start:
+    # tests/test_scr_train.py::test_base_fork_at_the_gate_equals_a_base_run_from_the_start)
+    forked = json.loads((ws / "ablation" / "base_s0" / "fork.json").read_text())["forked_at"]
+    assert forked is not None and 0 < forked < 300
+    assert f"[poi_s0] base mode forked at iteration {forked}" in proc.stdout
+    assert f"[base_s0] resumed from iteration {forked}" in proc.stdout
+    assert proc.stdout.index("[ablation] poi_s0") < proc.stdout.index("[ablation] base_s0")
 
 
 def test_run_killed_during_scr_training_resumes_without_redoing_earlier_stages(demo):

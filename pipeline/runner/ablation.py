@@ -19,6 +19,7 @@ from ..stages import evaluate as evaluate_stage
 from ..stages import run_pipeline
 from ..stages import train as train_stage
 from ..stages.base import StageContext
+from .compare import FORK_SIGNAL, forks_to_base
 from .engine import LocalEngine, ProgressFile, Task, task_resources
 from .workspace import Workspace, fingerprint, write_json_atomic
 
@@ -84,15 +85,21 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None
 def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds, threads: int | None = None) -> list[Task]:
     """The upstream stages (capture, 3DGS, novel views, renders: once, shared), then per seed the
     runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs.
+    With base and a poi run that holds the novel pixels until its gate, poi runs first and hands
+    base its state at the gate (:class:`pipeline.scr.train.BaseFork`): base waits for poi of its
+    seed and trains only the part after the gate, with the figures of a base run from the start.
     ``threads``: see :func:`run_ablation` (a task then asks its engine for that many CPUs)."""
-    order = [m for m in ("base", "poi", "por", "poa", "poi_3dgs") if m in modes]
+    fork = "poi" in modes and forks_to_base(_run_config(cfg, "poi", 0, None), modes)
+    order = [m for m in (("poi", "base") if fork else ("base", "poi")) + ("por", "poa", "poi_3dgs") if m in modes]
     cpus, gpus = task_resources(with_threads(cfg, threads))
     tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg, threads), cpus=cpus, gpus=gpus, progress=str(ws.root))]
     for seed in seeds:
         for mode in order:
-            needs = (UPSTREAM,) + ((f"poi_s{seed}",) if mode == "por" and "poi" in order else ())
+            after_poi = (mode == "por" and "poi" in order) or (mode == "base" and fork)  # kept count / fork
+            needs = (UPSTREAM,) + ((f"poi_s{seed}",) if after_poi else ())
             cpus, gpus = task_resources(with_threads(_run_config(cfg, mode, seed, None), threads))
-            tasks.append(Task(f"{mode}_s{seed}", run_one, (str(ws.root), cfg, mode, int(seed), threads), needs=needs,
+            args = (str(ws.root), cfg, mode, int(seed), threads, fork and mode == "poi")
+            tasks.append(Task(f"{mode}_s{seed}", run_one, args, needs=needs,
                               cpus=cpus, gpus=gpus, progress=str(ws.root / "ablation" / f"{mode}_s{seed}")))
     return tasks
 
@@ -111,10 +118,12 @@ def _run_config(cfg: dict, mode: str, seed: int, kept) -> dict:
     return deep_merge(cfg, {"scr": scr})
 
 
-def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = None, needs=None) -> dict | None:
+def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = None, fork_base: bool = False,
+            needs=None) -> dict | None:
     """Task: one mode x seed run in ``ablation/<mode>_s<seed>/`` (train, evaluate), or its stored
     result when that is for the same settings and views; None for poi_3dgs on unrefined views.
-    ``threads``: torch threads of this run (not in its key; see :func:`run_ablation`)."""
+    ``threads``: torch threads of this run (not in its key; see :func:`run_ablation`).
+    ``fork_base``: a poi run hands ``base_s<seed>`` its state at the gate (:func:`ablation_tasks`)."""
     ws = Workspace(workspace)
     if mode == "poi_3dgs" and not refined_views(ws):  # refined renders exist: also PoI on the raw renders
         return None
@@ -135,7 +144,11 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = No
         print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
     print(f"[ablation] {name}", flush=True)
     reporter = _PrintReporter(sub.root, name)
-    ctx = StageContext(sub, with_threads(run_cfg, threads), log=reporter.log, reporter=reporter)
+    fork = None
+    if fork_base:  # base_s<seed> resumes from the checkpoint this run leaves in its scr/ at the gate
+        base = _sub_workspace(ws, f"base_s{seed}")
+        fork = {"workdir": str(base.scr_dir), "signal": str(base.root / FORK_SIGNAL), "threads_after": None}
+    ctx = StageContext(sub, with_threads(run_cfg, threads), log=reporter.log, reporter=reporter, scr_fork=fork)
     reporter.status.start("train")
     train = train_stage.job(ctx)
     reporter.status.start("evaluate")
