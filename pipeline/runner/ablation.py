@@ -19,7 +19,7 @@ from ..stages import evaluate as evaluate_stage
 from ..stages import run_pipeline
 from ..stages import train as train_stage
 from ..stages.base import StageContext
-from .compare import FORK_SIGNAL, forks_to_base
+from .compare import fork_spec, forks_to_base
 from .engine import LocalEngine, ProgressFile, Task, task_resources
 from .workspace import Workspace, fingerprint, write_json_atomic
 
@@ -144,10 +144,8 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = No
         print(f"[ablation] {name}: stored result is for other settings or views, running again", flush=True)
     print(f"[ablation] {name}", flush=True)
     reporter = _PrintReporter(sub.root, name)
-    fork = None
-    if fork_base:  # base_s<seed> resumes from the checkpoint this run leaves in its scr/ at the gate
-        base = _sub_workspace(ws, f"base_s{seed}")
-        fork = {"workdir": str(base.scr_dir), "signal": str(base.root / FORK_SIGNAL), "threads_after": None}
+    # base_s<seed> resumes from the checkpoint this run leaves in its scr/ at the gate
+    fork = fork_spec(_sub_workspace(ws, f"base_s{seed}"), None) if fork_base else None
     ctx = StageContext(sub, with_threads(run_cfg, threads), log=reporter.log, reporter=reporter, scr_fork=fork)
     reporter.status.start("train")
     train = train_stage.job(ctx)

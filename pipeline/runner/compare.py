@@ -96,6 +96,12 @@ def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = 
     run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
 
 
+def fork_spec(base: Workspace, threads_after: int | None) -> dict:
+    """The train job's ``scr_fork`` (:class:`pipeline.scr.train.BaseFork`) that leaves base's checkpoint
+    and buffer in ``base``'s scr/ folder and its signal in ``base``/fork.json."""
+    return {"workdir": str(base.scr_dir), "signal": str(base.root / FORK_SIGNAL), "threads_after": threads_after}
+
+
 def forks_to_base(cfg: dict, others) -> bool:
     """Whether the workspace's own run can hand ``base`` (one of ``others``) its state at the gate."""
     scr = cfg.get("scr") or {}
@@ -109,9 +115,9 @@ def _fork_then_side_by_side(workspace, cfg: dict, others, force: bool, threads: 
     the poi run has forked (or said why it cannot), or when the own stages have ended (their train
     stage current, or failed)."""
     sub = comparison_workspace(Workspace(workspace), "base")
-    signal = sub.root / FORK_SIGNAL
+    fork = fork_spec(sub, share)
+    signal = Path(fork["signal"])
     signal.unlink(missing_ok=True)
-    fork = {"workdir": str(sub.scr_dir), "signal": str(signal), "threads_after": share}
     own_done = threading.Event()
 
     def own():
