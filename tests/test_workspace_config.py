@@ -41,3 +41,34 @@ def test_override_reaches_a_sub_table_the_defaults_leave_out():
     cfg = build_config(overrides=["scr.buffer.image_height=240", "scr.buffer.samples_per_image=512"])
     assert cfg["scr"]["buffer"] == {"image_height": 240, "samples_per_image": 512}
     assert cfg["scr"]["iterations"] == DEFAULTS["scr"]["iterations"]
+
+
+def test_a_later_layer_replaces_a_free_form_table_whole(tmp_path):
+    # render.refiner_options is one value (a table passed to the backend as it is): a config file
+    # that says {} must clear the options a workspace's saved config.json had. Merged key by key,
+    # the saved {"blend": "best"} survived, and `run.py render -c file` reported the stage current
+    # under the file's settings while its EXRs held the old refiner's output.
+    from argparse import Namespace
+
+    from pipeline.runner.cli import config_from_args
+
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    saved = build_config(overrides=["render.refiner=warp", 'render.refiner_options={"blend": "best", "k": 2}'])
+    (ws / "config.json").write_text(json.dumps(saved))
+    cleared = tmp_path / "cleared.json"
+    cleared.write_text(json.dumps({"render": {"refiner": "warp", "refiner_options": {}}}))
+    other = tmp_path / "other.toml"
+    other.write_text('[render]\nrefiner_options = {k = 8}\n')
+
+    def layered(config, overrides=()):
+        return config_from_args(Namespace(workspace=str(ws), config=config, overrides=list(overrides)),
+                                use_workspace=True)
+
+    assert layered(None)["render"]["refiner_options"] == {"blend": "best", "k": 2}  # nothing said: kept
+    assert layered(cleared)["render"]["refiner_options"] == {}
+    assert layered(other)["render"]["refiner_options"] == {"k": 8}
+    # --set into the table still sets one entry of whatever the layers below gave
+    assert layered(other, ["render.refiner_options.blend=angle"])["render"]["refiner_options"] == {"k": 8, "blend": "angle"}
+    # sections still merge key by key
+    assert layered(other)["render"]["refiner"] == "warp"

@@ -249,11 +249,16 @@ def _defaults() -> dict:
 DEFAULTS: dict = _defaults()
 
 
-def deep_merge(base: dict, override: dict) -> dict:
+def deep_merge(base: dict, override: dict, _prefix: str = "") -> dict:
+    """``base`` with ``override`` laid over it: sections merge key by key, values replace. A
+    free-form table (a ``Key(dict)`` such as ``render.refiner_options``) is one value, so a later
+    layer replaces it whole: ``refiner_options = {}`` in a config file clears the options a
+    workspace's saved config.json had, instead of keeping them under the new settings."""
     out = copy.deepcopy(base)
     for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = deep_merge(out[key], value)
+        spec = SCHEMA.get(_prefix + key)
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and not (spec and spec.type is dict):
+            out[key] = deep_merge(out[key], value, f"{_prefix}{key}.")
         else:
             out[key] = copy.deepcopy(value)
     return out
@@ -529,7 +534,7 @@ def markdown() -> str:
         "A config file (TOML or JSON, `--config`) holds any of these keys by section; `--set section.key=value` "
         "overrides one (the value is parsed as JSON when it parses, else taken as text). Later layers win: "
         "defaults, the workspace's saved config.json (single-stage commands), the config file, the command's own "
-        "options, `--small`, `--set`. The result is checked before anything is written or any job starts: an "
+        "options, `--small`, `--set`. A free-form table (`render.refiner_options`) is one value: a later layer replaces it whole. The result is checked before anything is written or any job starts: an "
         "unknown key or a value outside its type or range is a one-line error naming the key (and the file). "
         "Text is never read as a number: `iterations = \"300\"` in a file is an error, `--set scr.iterations=300` "
         "is a number.",
