@@ -1,6 +1,9 @@
 """Benchmark of SCR's two hot paths in float32 and in bfloat16 autocast on this CPU: XFeat on one
 640x480 image and one training step of the head (5120 pixels, width 256), and which precision
-``scr.autocast`` unset picks here (pipeline/scr/precision.py).
+``scr.autocast`` unset picks here (pipeline/scr/precision.py), and how near the head's step comes
+to this CPU's own matrix-multiply peak (a float32 5120 x 512 x 512 product): a step at the peak
+cannot get faster without fewer FLOPs (smaller batch or head, fewer iterations) or a CPU with
+native bfloat16.
 
 Run: ``.venv/bin/python benchmarks/bench_precision.py [--threads 1] [--repeats 3]``. Prints seconds
 per call; say which CPU (it prints /proc/cpuinfo's model name and torch's CPU capability).
@@ -38,14 +41,24 @@ def main() -> None:
     head = SCRHead(64, 256, 1, torch.zeros(3))
     opt = torch.optim.AdamW(head.parameters(), 1e-4)
     x = torch.randn(5120, 64)
+    a, b = torch.randn(5120, 512), torch.randn(512, 512)
+    for _ in range(3):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(20 * args.repeats):
+        a @ b
+    peak = 2 * 5120 * 512 * 512 / ((time.perf_counter() - t) / (20 * args.repeats)) / 1e9
+    step_flop = 6 * sum(p.numel() for p in head.parameters()) * len(x)  # forward + backward, 2 FLOP a MAC
+    print(f"float32 matmul 5120x512x512: {peak:.0f} GFLOPS; a head step is {step_flop / 1e9:.1f} GFLOP")
     for label, ac in (("float32", False), ("bfloat16", True)):
         encode(enc, gray, autocast=ac)
         t = time.perf_counter()
         for _ in range(args.repeats):
             encode(enc, gray, autocast=ac)
         t_enc = (time.perf_counter() - t) / args.repeats
-        t = time.perf_counter()
-        for _ in range(args.repeats):
+        for i in range(args.repeats + 1):  # the first step (allocations) is not timed
+            if i == 1:
+                t = time.perf_counter()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=ac):
                 y = head(x)
             loss = y.float().abs().mean()
@@ -53,7 +66,8 @@ def main() -> None:
             loss.backward()
             opt.step()
         t_step = (time.perf_counter() - t) / args.repeats
-        print(f"  {label:9s} XFeat 640x480: {t_enc:.3f} s   head step (5120 px): {t_step:.3f} s")
+        print(f"  {label:9s} XFeat 640x480: {t_enc:.3f} s   head step (5120 px): {t_step:.3f} s "
+              f"({step_flop / t_step / 1e9:.0f} GFLOPS, {step_flop / t_step / 1e9 / peak:.0%} of the float32 matmul peak)")
 
 
 if __name__ == "__main__":
