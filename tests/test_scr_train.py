@@ -70,6 +70,55 @@ def test_resume_after_cancel_equals_uninterrupted_run(tiny_scene, tmp_path):
     assert not list((tmp_path / "b").glob(".*tmp*"))  # atomic saves leave no temporaries
 
 
+def test_a_rerender_under_the_same_names_trains_afresh_not_from_the_old_checkpoint(tiny_scene, tmp_path):
+    """Novel views re-rendered (another refiner, other poses) keep their names; the run key is
+    over their pixels and poses, so the finished run of the old pixels is neither resumed nor its
+    feature buffer reused, and with ``prune`` (the train stage) its files are deleted."""
+    from dataclasses import replace
+
+    mapping, novel = tiny_scene
+    cfg = dict(TINY, mode="poa")
+    first = train_scr(cfg, mapping, novel, reporter=Reporter(tmp_path / "w"))
+    def run_files():
+        return sorted(p.name for p in (tmp_path / "w").glob("*-*.pt"))
+
+    old_files = run_files()
+    assert len(old_files) == 2  # checkpoint-<key>.pt, buffer-<key>.pt
+    same = Reporter(tmp_path / "w")
+    train_scr(cfg, mapping, novel, reporter=same)
+    assert any(m.startswith("resumed from iteration 30") for m in same.messages)  # same content: resumes
+    moved = room_view(0, 2, "novel", phase=0.7)
+    rerendered = [ViewImage(replace(moved, name=novel[0].view.name), render(moved)[0]), novel[1]]
+    assert [v.view.name for v in rerendered] == [v.view.name for v in novel]
+    rep = Reporter(tmp_path / "w")
+    second = train_scr(cfg, mapping, rerendered, reporter=rep, prune=True)
+    assert not any("resumed" in m or "loaded feature buffer" in m for m in rep.messages), rep.messages
+    assert any(m.startswith("feature buffer:") for m in rep.messages)
+    assert second.history[-1]["loss"] != first.history[-1]["loss"]
+    new_files = run_files()
+    assert len(new_files) == 2 and not set(new_files) & set(old_files)
+
+
+def test_views_digest_follows_pose_pixels_and_image_files(tiny_scene, tmp_path):
+    from dataclasses import replace
+
+    from pipeline.core.capture import views_digest
+
+    mapping, _ = tiny_scene
+    d = views_digest(mapping)
+    assert views_digest(mapping) == d
+    moved = [ViewImage(replace(mapping[0].view, t=mapping[0].view.t + 1e-9), mapping[0].rgb)] + mapping[1:]
+    assert views_digest(moved) != d
+    brighter = [ViewImage(mapping[0].view, np.clip(mapping[0].rgb + 1, 0, 255).astype(mapping[0].rgb.dtype))]
+    assert views_digest(brighter + mapping[1:]) != d
+    img = tmp_path / "a.jpg"
+    img.write_bytes(b"x" * 10)
+    on_disk = [replace(mapping[0].view, image_path="a.jpg")]
+    k = views_digest(on_disk, tmp_path)
+    img.write_bytes(b"y" * 11)  # the photo replaced under the same name
+    assert views_digest(on_disk, tmp_path) != k
+
+
 def test_observer_sees_every_batch_with_mapping_and_novel_errors(tiny_scene):
     """The hook behind benchmarks/bench_poi_errors.py: one call per iteration with the batch's
     errors, validity and novel flags (poa: novel entries train alongside mapping ones)."""

@@ -164,3 +164,43 @@ def read_capture_json(path) -> Capture:
                        source=str(path), image_dir=str(path.parent))
     except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(path, f"bad points or colours ({exc})") from None
+
+
+# ------------------------------------------------------------------------------------- content keys
+
+def views_digest(items, image_root=None) -> str:
+    """A key of what a training run reads from its views, not only their names: each view's name,
+    kind, camera and exact pose, and its pixels -- the bytes of in-memory pixels (objects with
+    ``rgb`` and optional ``valid`` arrays, e.g. :class:`pipeline.scr.buffer.ViewImage`), or the
+    image file's path, size and modification time (relative paths under ``image_root``).
+
+    Checkpoints and feature buffers are keyed by it, so a re-render (another refiner, other novel
+    poses under the same names) or an edited capture trains afresh instead of resuming a run of
+    other pixels."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for item in items:
+        v = getattr(item, "view", item)
+        c = v.camera
+        h.update(repr((v.name, v.kind, c.width, c.height, c.fx, c.fy, c.cx, c.cy)).encode())
+        h.update(np.ascontiguousarray(v.R, np.float64).tobytes() + np.ascontiguousarray(v.t, np.float64).tobytes())
+        rgb = getattr(item, "rgb", None)
+        if rgb is not None:
+            for a in (rgb, getattr(item, "valid", None)):
+                if a is None:
+                    h.update(b"-")
+                    continue
+                a = np.ascontiguousarray(a)
+                h.update(repr((a.shape, a.dtype.str)).encode())
+                h.update(a.data)
+        elif v.image_path is not None:
+            p = Path(v.image_path)
+            if not p.is_absolute() and image_root:
+                p = Path(image_root) / p
+            try:
+                st = p.stat()
+                h.update(repr((str(p), st.st_size, st.st_mtime_ns)).encode())
+            except OSError:
+                h.update(repr((str(p), None)).encode())
+    return h.hexdigest()

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from ..core.atomic import torch_save_atomic, write_json_atomic
+from ..core.capture import views_digest
 from ..core.config import check_value, schema_default
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
 from ..core.errors import InputError
@@ -129,7 +130,9 @@ class _NullReporter:
         return False
 
 
-def _config_key(cfg: SCRConfig, names) -> str:
+def _config_key(cfg: SCRConfig, views_key: str) -> str:
+    """The run key of checkpoints and feature buffers: the settings that change the result and
+    ``views_key`` (:func:`pipeline.core.capture.views_digest` of the views it trains on)."""
     d = cfg.to_dict()
     for k in ("checkpoint_every", "report_every", "threads"):
         d.pop(k)
@@ -137,7 +140,7 @@ def _config_key(cfg: SCRConfig, names) -> str:
         d.pop("depth_weight", None)  # the RGB-only runs keep the buffers and checkpoints they had
     if d.get("w_decay_from") == "start":
         d.pop("w_decay_from")  # so do the runs of the paper's decay, from before the option
-    return hashlib.sha256(json.dumps([d, list(names)], sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps([d, views_key], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -164,9 +167,10 @@ class BaseFork:
     signal: Path
     threads_after: int | None = None
 
-    def paths(self, cfg: SCRConfig, mapping_names) -> tuple[Path, Path]:
-        """The checkpoint and feature buffer of base mode with ``cfg``'s settings (its run key)."""
-        key = _config_key(dataclasses.replace(cfg, mode="base"), mapping_names)
+    def paths(self, cfg: SCRConfig, mapping_key: str) -> tuple[Path, Path]:
+        """The checkpoint and feature buffer of base mode with ``cfg``'s settings on the mapping
+        views of content key ``mapping_key`` (its run key)."""
+        key = _config_key(dataclasses.replace(cfg, mode="base"), mapping_key)
         return Path(self.workdir) / f"checkpoint-{key}.pt", Path(self.workdir) / f"buffer-{key}.pt"
 
     def tell(self, forked_at: int | None, reason: str = "") -> None:
@@ -231,14 +235,17 @@ def _dist():
 
 def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
               encoder=None, buffer: FeatureBuffer | None = None, observer=None, depths: dict | None = None,
-              fork: BaseFork | None = None) -> SCRResult:
+              fork: BaseFork | None = None, prune: bool = False) -> SCRResult:
     """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
     novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
     kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
     is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
     measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py).
     ``depths``: registered depth maps of mapping views by name, read when ``depth_weight > 0``.
-    ``fork``: hand a base run of the same settings this run's state at the gate (:class:`BaseFork`)."""
+    ``fork``: hand a base run of the same settings this run's state at the gate (:class:`BaseFork`).
+    Checkpoints and buffers are keyed by the settings and the views' content (names, poses,
+    pixels: :func:`pipeline.core.capture.views_digest`); ``prune`` deletes the other keys' files in
+    ``workdir`` (a stage's own folder, where they are stale)."""
     cfg = config if isinstance(config, SCRConfig) else SCRConfig.from_dict(config)
     reporter = reporter or _NullReporter()
     workdir = Path(workdir) if workdir is not None else (Path(reporter.workdir) if getattr(reporter, "workdir", None) else None)
@@ -249,12 +256,18 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     novel_views = list(novel_views)
     if cfg.mode != "base" and not novel_views:
         raise InputError("novel views", f"mode {cfg.mode!r} needs novel views, none were given")
-    names = [getattr(v, "view", v).name for v in list(mapping_views) + novel_views]
-    key = _config_key(cfg, names)
+    mapping_views = list(mapping_views)
+    mapping_key = views_digest(mapping_views, image_root)
+    key = _config_key(cfg, views_digest(mapping_views + novel_views, image_root))
     t0 = time.time()
     reporter.log(describe(device, cfg.autocast))
     if workdir is not None:
         workdir.mkdir(parents=True, exist_ok=True)
+        if prune and rank == 0:
+            for old in [*workdir.glob("checkpoint-*.pt"), *workdir.glob("buffer-*.pt")]:
+                if old.stem.split("-", 1)[1] != key:
+                    old.unlink(missing_ok=True)
+                    reporter.log(f"removed {old.name}: from a run of other settings or views")
     buffer_path = workdir / f"buffer-{key}.pt" if workdir is not None else None
     if encoder is None and (buffer is None or novel_views):
         encoder = load_encoder(cfg.encoder, cfg.encoder_weights, cfg.device)
@@ -313,7 +326,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
             _take_share(fork)
         else:
             n_map = int((~buffer.is_novel).sum())
-            fork_path, base_buffer = fork.paths(cfg, [getattr(v, "view", v).name for v in mapping_views])
+            fork_path, base_buffer = fork.paths(cfg, mapping_key)
             base_filter = PoIFilter(torch.zeros(n_map, dtype=torch.bool), "base", cfg.tau_r, cfg.iterations + 1,
                                     cfg.por_count, cfg.seed)
             if not base_buffer.is_file():

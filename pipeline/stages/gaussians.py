@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..core.capture import views_digest
 from ..core.depth import registered_depths
 from ..runner.workspace import fingerprint
 from .base import Stage, StageContext, load_capture, run_in_job
@@ -33,9 +34,12 @@ def job(ctx: StageContext) -> dict:
                                     densify_every=max(50, round(100 * it / 30_000)),
                                     densify_from=max(50, round(500 * it / 30_000)),
                                     lambda_depth=float(g.get("depth_weight", 0.0)))
-    # The checkpoint is keyed by the settings and the training views: a run with other settings
-    # starts afresh instead of resuming someone else's model.
-    key = fingerprint(g, sorted(v.name for v in capture.views_of_kind("mapping")))[:16]
+    # The checkpoint is keyed by the settings and the training views (names, poses, image files:
+    # views_digest): a run with other settings or another capture under the same names starts
+    # afresh instead of resuming someone else's model.
+    mapping = capture.views_of_kind("mapping")
+    key = fingerprint(g, sorted(v.name for v in mapping),
+                      views_digest(sorted(mapping, key=lambda v: v.name), capture.image_dir))[:16]
     for old in ws.gaussians_dir.glob("checkpoint*.pt"):
         if old.name != f"checkpoint-{key}.pt":
             old.unlink()

@@ -109,7 +109,7 @@ def job(ctx: StageContext) -> dict:
         f = ctx.scr_fork
         fork = BaseFork(Path(f["workdir"]), Path(f["signal"]), f.get("threads_after"))
     result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=ctx.reporter, image_root=capture.image_dir,
-                       depths=depths, fork=fork)
+                       depths=depths, fork=fork, prune=True)
     if result.status == "cancelled":
         return {"status": "cancelled"}
     torch_save_atomic(head_state(result.head), ws.scr_dir / "head.pt")
