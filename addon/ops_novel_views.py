@@ -36,6 +36,8 @@ def _bnv_or_report(operator):
 
 STRATEGY_ITEMS = [
     ("neighbourhood", "Neighbourhood", "Dense captures: interpolate between neighbouring poses and perturb"),
+    ("gaps", "Gaps", "Captures with holes in their path: fill the longest jumps between consecutive cameras "
+                     "(name order)"),
     ("fisher", "Fisher (FisherRF)", "Sparse captures: pick views of highest expected information gain "
                                     "(needs a Gaussian model; runs as a background job)"),
 ]
@@ -47,6 +49,8 @@ class PoINovelViews(JobSlotProperties, bpy.types.PropertyGroup):
                        default=DEFAULTS["novel"]["count"])
     seed: IntProperty(name="Seed", min=0, default=DEFAULTS["novel"]["seed"])
     neighbours: IntProperty(name="Neighbours", description="Nearest poses to interpolate towards", min=0, default=4)
+    gap_factor: FloatProperty(name="Gap Factor", description="Gaps: a step between consecutive cameras longer than "
+                              "this many median steps is a gap", min=1.01, default=DEFAULTS["novel"]["gap_factor"])
     max_translation: FloatProperty(name="Max Offset", description="Largest random camera move", min=0.0,
                                    default=DEFAULTS["novel"]["max_translation"], subtype="DISTANCE", unit="LENGTH")
     max_rotation_deg: FloatProperty(name="Max Turn (°)", description="Largest random camera rotation, degrees",
@@ -73,7 +77,8 @@ class PoINovelViews(JobSlotProperties, bpy.types.PropertyGroup):
         return SamplingSettings(strategy=self.strategy, count=self.count, seed=self.seed, neighbours=self.neighbours,
                                 max_translation=self.max_translation, max_rotation_deg=self.max_rotation_deg,
                                 margin=self.margin, box_min=box[0], box_max=box[1], min_distance=self.min_distance,
-                                min_coverage=self.min_coverage, candidates=self.candidates)
+                                min_coverage=self.min_coverage, candidates=self.candidates,
+                                gap_factor=self.gap_factor)
 
 
 def _slot(scene):
@@ -249,7 +254,7 @@ class POI_PT_novel_views(bpy.types.Panel):
             col.label(text="Jobs Folder")
             col.prop(props, "jobs_dir", text="")
         col = layout.column(align=True)
-        col.prop(props, "neighbours")
+        col.prop(props, "gap_factor" if props.strategy == "gaps" else "neighbours")
         col.prop(props, "max_translation")
         col.prop(props, "max_rotation_deg", text="Max Turn")
         box = layout.box()

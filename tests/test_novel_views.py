@@ -196,6 +196,46 @@ def test_bounds_that_admit_no_view_are_a_clear_error(kitchen):
         sample_novel_views(kitchen, SamplingSettings(count=3, min_distance=100.0, max_tries_per_view=10))
 
 
+def _segment_distance(p, a, b):
+    ab = b - a
+    s = np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + s * ab)))
+
+
+def test_gap_views_fill_the_hole_in_the_path_that_neighbourhood_views_miss(redkitchen):
+    """A redkitchen path with frames 44-64 cut out: 'gaps' puts every view across the jump
+    40 -> 68, within GAP_PERTURBATION x its length of the segment, and nearer the left-out
+    frames (where queries of such a capture would be) than neighbourhood views get."""
+    from pipeline.views.sampling import GAP_PERTURBATION, path_gaps
+
+    frames = [f for f in range(0, 120, 4) if not 44 <= f <= 64]
+    cap = kitchen_capture(redkitchen, frames=frames)
+    idx, _ = path_gaps(cap.views, 3.0, 0.5)
+    a, b = cap.views[frames.index(40)], cap.views[frames.index(68)]
+    assert idx.tolist() == [frames.index(40)]  # the one gap, and not the ordinary 4-frame steps
+    gaps = sample_novel_views(cap, SamplingSettings(strategy="gaps", count=12, seed=2))
+    assert len(gaps) == 12 and [v.name for v in gaps] == [f"novel_{i:05d}" for i in range(12)]
+    span = float(np.linalg.norm(b.centre - a.centre))
+    assert max(_segment_distance(v.centre, a.centre, b.centre) for v in gaps) <= GAP_PERTURBATION * span + 1e-9
+    hood = sample_novel_views(cap, SamplingSettings(count=12, seed=2))
+    held_out = kitchen_capture(redkitchen, frames=range(48, 64, 4), depth_frames=(48,)).views
+    def nearest(views):
+        return np.median([min(np.linalg.norm(q.centre - v.centre) for v in views) for q in held_out])
+    assert nearest(gaps) < 0.5 * nearest(hood)
+    again = sample_novel_views(cap, SamplingSettings(strategy="gaps", count=12, seed=2))
+    np.testing.assert_array_equal(poses(gaps), poses(again))
+
+
+def test_gaps_on_a_path_without_gaps_is_a_clear_error(kitchen):
+    even = Capture(views=[View(f"v{i}", KITCHEN_CAM, np.eye(3), np.array([0.05 * i, 0.0, 0.0])) for i in range(6)],
+                   points=kitchen.points, source="/data/even_path")
+    with pytest.raises(InputError, match=r"/data/even_path: novel.strategy = 'gaps': the path of the 6 anchors has "
+                                         r"no step longer than 3 x its median step"):
+        sample_novel_views(even, SamplingSettings(strategy="gaps", count=3))
+    with pytest.raises(InputError, match="gap_factor must exceed 1"):
+        SamplingSettings(strategy="gaps", gap_factor=1.0).validate()
+
+
 def test_bad_settings_are_rejected():
     with pytest.raises(InputError, match="strategy must be one of"):
         SamplingSettings(strategy="random").validate()

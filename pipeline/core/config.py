@@ -98,8 +98,9 @@ SCHEMA: dict[str, Key] = {
     "gaussians.seed": Key(int, 0, "random seed of the training", min=0),
     # ------------------------------------------------------------------ novel: novel-view sampling
     "novel.strategy": Key(str, "neighbourhood", "neighbourhood: perturbed interpolations between nearby anchors; "
-                          "fisher: the candidates that add the most information (docs/novel_views.md)",
-                          choices=("neighbourhood", "fisher")),
+                          "gaps: along the longest jumps of the anchors' path (capture order), where it left a "
+                          "gap; fisher: the candidates that add the most information (docs/novel_views.md)",
+                          choices=("neighbourhood", "gaps", "fisher")),
     "novel.anchors": Key(str, "mapping", "poses to sample around: mapping; query (the paper's dense protocol, which "
                          "starts from the evaluation poses: for benchmarks only); or a views.json / COLMAP model "
                          "folder of user poses"),
@@ -107,6 +108,8 @@ SCHEMA: dict[str, Key] = {
     "novel.max_translation": Key(float, 0.15, "perturbation bound of the camera centre (scene units: metres for "
                                  "7-Scenes)", min=0),
     "novel.max_rotation_deg": Key(float, 10.0, "perturbation bound of the rotation (degrees)", min=0, max=180),
+    "novel.gap_factor": Key(float, 3.0, "strategy gaps: a step between consecutive anchors is a gap when it is "
+                            "longer than this many times the median step (pose distance)", min=1.0),
     "novel.min_coverage": Key(float, 0.7, "keep a view only when the scene covers at least this share of the image "
                               "(mean accumulated opacity of the model). Formerly novel.min_opacity", min=0, max=1),
     "novel.seed": Key(int, 0, "random seed of the sampling", min=0),

@@ -21,7 +21,7 @@ def sampling_settings(cfg: dict):
     n = cfg["novel"]
     return SamplingSettings(strategy=n["strategy"], count=int(n["count"]), seed=int(n["seed"]),
                             max_translation=float(n["max_translation"]), max_rotation_deg=float(n["max_rotation_deg"]),
-                            min_coverage=float(n["min_coverage"]))
+                            min_coverage=float(n["min_coverage"]), gap_factor=float(n["gap_factor"]))
 
 
 def _anchor_path(cfg: dict) -> Path | None:

@@ -1,10 +1,13 @@
 """Novel camera poses for augmentation: sampling strategies and the constraints they obey (bpy-free).
 
-Two strategies (see ../shared/notes/method.md):
+Three strategies (see ../shared/notes/method.md):
 
 * ``"neighbourhood"`` (dense captures): new poses between nearest neighbours of a pose set
   (the mapping poses by default, or any user-given set such as a planned route) in pose space --
   centre lerp + rotation slerp -- then perturbed in position and orientation within bounds.
+* ``"gaps"`` (captures with holes in their path): new poses along the longest jumps between
+  consecutive anchors (capture order), where the path left a gap -- frames dropped, or a walk
+  that sped up -- centre lerp + rotation slerp across the jump, then perturbed within the gap.
 * ``"fisher"`` (sparse captures): candidates from the neighbourhood sampler with wider bounds,
   picked greedily by FisherRF's expected information gain (:mod:`.fisher`, needs torch and a
   Gaussian model).
@@ -29,8 +32,12 @@ from ..core.config import DEFAULTS
 from ..core.errors import InputError
 from .common import progress_bar, render_camera, views_from_json, views_to_json  # noqa: F401 (re-exported)
 
-STRATEGIES = ("neighbourhood", "fisher")
+STRATEGIES = ("neighbourhood", "gaps", "fisher")
 NOVEL_NAME_FORMAT = "novel_{:05d}"
+# gaps: a view's random offset is at most this share of its gap's length (and at most
+# max_translation), its random turn at most this share of max_rotation_deg, so that the views
+# stay in the gap they fill instead of landing beside the path the anchors already cover.
+GAP_PERTURBATION = 0.25
 COVERAGE_GRID = 8  # cells per image side for the sparse-point coverage estimate
 
 
@@ -53,6 +60,9 @@ class SamplingSettings:
     rotation_weight: float = 0.5
     max_translation: float = DEFAULTS["novel"]["max_translation"]
     max_rotation_deg: float = DEFAULTS["novel"]["max_rotation_deg"]
+    # gaps: a step between consecutive anchors is a gap when its pose distance exceeds this many
+    # times the median step (GAP_PERTURBATION says how far a view may stray from the jump).
+    gap_factor: float = DEFAULTS["novel"]["gap_factor"]
     # bounds: camera-centre box of the anchors grown by ``margin`` unless a user box is given.
     margin: float = 0.25
     box_min: tuple | None = None
@@ -75,6 +85,9 @@ class SamplingSettings:
             raise InputError("settings", f"strategy must be one of {STRATEGIES}, not {self.strategy!r}")
         if self.count < 1:
             raise InputError("settings", f"count must be at least 1, not {self.count}")
+        if self.gap_factor <= 1.0:
+            raise InputError("settings", f"gap_factor must exceed 1 (a gap is longer than the median step), "
+                                         f"not {self.gap_factor}")
         for name in ("max_translation", "max_rotation_deg", "margin", "min_distance", "rotation_weight"):
             if getattr(self, name) < 0:
                 raise InputError("settings", f"{name} must not be negative ({getattr(self, name)})")
@@ -235,12 +248,20 @@ def propose_pose(anchors: list[View], neighbour_ids: np.ndarray, rng: np.random.
         R = slerp_rotation(a.R, b.R, alpha)
     else:
         centre, R = a.centre.copy(), a.R.copy()
+    R, t = perturb_pose(centre, R, rng, max_translation, max_rotation_deg)
+    return a, R, t
+
+
+def perturb_pose(centre: np.ndarray, R: np.ndarray, rng: np.random.Generator, max_translation: float,
+                 max_rotation_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` of a pose moved uniformly in a ball of radius ``max_translation`` about ``centre``
+    and turned about a random axis of the camera by an angle up to ``max_rotation_deg``."""
     radius = max_translation * float(rng.uniform()) ** (1.0 / 3.0)  # uniform in the ball
     centre = centre + radius * _random_unit_vector(rng)
     angle = math.radians(max_rotation_deg) * float(rng.uniform())
     R_wc = R.T @ axis_angle_matrix(_random_unit_vector(rng), angle)  # perturb about the camera's own axes
     R = R_wc.T
-    return a, R, -R @ centre
+    return R, -R @ centre
 
 
 def neighbour_table(anchors: list[View], k: int, rotation_weight: float) -> np.ndarray:
@@ -283,6 +304,71 @@ def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, 
     return accepted
 
 
+# ---------------------------------------------------------------- gap sampling
+
+def path_gaps(anchors: list[View], gap_factor: float, rotation_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """The gaps of the anchors' path: ``(i, length)`` arrays, one entry per step ``i -> i + 1``
+    (capture order) whose pose distance exceeds ``gap_factor`` times the median step."""
+    if len(anchors) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    C = np.array([v.centre for v in anchors]).reshape(-1, 3)
+    Q = np.array([matrix_to_quat_wxyz(v.R) for v in anchors]).reshape(-1, 4)
+    dc = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    angle = 2.0 * np.arccos(np.clip(np.abs(np.sum(Q[:-1] * Q[1:], axis=1)), 0.0, 1.0))
+    step = dc + rotation_weight * angle
+    median = float(np.median(step))
+    idx = np.flatnonzero(step > gap_factor * median) if median > 0 else np.flatnonzero(step > 0)
+    return idx, step[idx]
+
+
+def sample_gap_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
+                     gap_factor: float, rotation_weight: float, max_translation: float, max_rotation_deg: float,
+                     max_tries: int, first_index: int = 0, source: str = "", progress: bool = False) -> list[View]:
+    """Up to ``count`` accepted novel views inside the gaps of the anchors' path.
+
+    Each candidate picks a gap with probability proportional to its length, a point a uniform
+    random fraction of the way across it (centre lerp, rotation slerp between the anchors either
+    side), then a perturbation of at most ``GAP_PERTURBATION`` x the gap's centre distance (capped
+    by ``max_translation``) and ``GAP_PERTURBATION`` x ``max_rotation_deg``. Raises when the path has
+    no gap or no candidate is accepted.
+    """
+    idx, length = path_gaps(anchors, gap_factor, rotation_weight)
+    if idx.size == 0:
+        raise InputError(source or "anchors", f"novel.strategy = 'gaps': the path of the {len(anchors)} anchors has no "
+                         f"step longer than {gap_factor:g} x its median step (no gap to fill); "
+                         "use 'neighbourhood' or a smaller novel.gap_factor")
+    p = length / length.sum()
+    accepted: list[View] = []
+    reasons: Counter = Counter()
+    bar = progress_bar(count, "sampling novel views in the gaps", progress)
+    tries = 0
+    while len(accepted) < count and tries < max_tries:
+        tries += 1
+        i = int(idx[rng.choice(idx.size, p=p)])
+        a, b = anchors[i], anchors[i + 1]
+        alpha = float(rng.uniform())
+        centre = (1 - alpha) * a.centre + alpha * b.centre
+        R = slerp_rotation(a.R, b.R, alpha)
+        span = float(np.linalg.norm(b.centre - a.centre))
+        R, t = perturb_pose(centre, R, rng, min(max_translation, GAP_PERTURBATION * span),
+                            GAP_PERTURBATION * max_rotation_deg)
+        near = a if alpha < 0.5 else b
+        view = View(NOVEL_NAME_FORMAT.format(first_index + len(accepted)), near.camera, R, t,
+                    camera_id=near.camera_id, kind="novel")
+        reason = constraints.rejection(view)
+        if reason is None:
+            accepted.append(view)
+            bar.update(1)
+        else:
+            reasons[reason] += 1
+    bar.close()
+    if not accepted:
+        detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common())
+        raise InputError(source or "bounds", f"the gaps admit no novel view: all {tries} candidate poses in the "
+                         f"{idx.size} gaps were rejected ({detail})")
+    return accepted
+
+
 # ---------------------------------------------------------------- entry point
 
 def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors: list[View] | None = None,
@@ -313,6 +399,12 @@ def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors:
     constraints = make_constraints(capture, anchors, settings, model, render_fn)
     first = _next_free_index(keep)
     common = dict(neighbours=settings.neighbours, rotation_weight=settings.rotation_weight, source=source)
+    if settings.strategy == "gaps":
+        return sample_gap_poses(anchors, wanted, constraints, rng, gap_factor=settings.gap_factor,
+                                rotation_weight=settings.rotation_weight, max_translation=settings.max_translation,
+                                max_rotation_deg=settings.max_rotation_deg,
+                                max_tries=wanted * settings.max_tries_per_view, first_index=first,
+                                source=source, progress=progress)
     if settings.strategy == "neighbourhood":
         return sample_poses(anchors, wanted, constraints, rng, max_translation=settings.max_translation,
                             max_rotation_deg=settings.max_rotation_deg,
