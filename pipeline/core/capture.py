@@ -172,7 +172,8 @@ def views_digest(items, image_root=None) -> str:
     """A key of what a training run reads from its views, not only their names: each view's name,
     kind, camera and exact pose, and its pixels -- the bytes of in-memory pixels (objects with
     ``rgb`` and optional ``valid`` arrays, e.g. :class:`pipeline.scr.buffer.ViewImage`), or the
-    image file's path, size and modification time (relative paths under ``image_root``).
+    image file's path as the view gives it, its size and modification time (a relative path read
+    under ``image_root``).
 
     Checkpoints and feature buffers are keyed by it, so a re-render (another refiner, other novel
     poses under the same names) or an edited capture trains afresh instead of resuming a run of
@@ -200,7 +201,10 @@ def views_digest(items, image_root=None) -> str:
                 p = Path(image_root) / p
             try:
                 st = p.stat()
-                h.update(repr((str(p), st.st_size, st.st_mtime_ns)).encode())
+                sig = (st.st_size, st.st_mtime_ns)
             except OSError:
-                h.update(repr((str(p), None)).encode())
+                sig = None
+            # the path as the view gives it, not as resolved: a sub-workspace that reads the
+            # capture through a link (compare/<mode>/, ablation/<run>/) trains on the same views
+            h.update(repr((str(v.image_path), sig)).encode())
     return h.hexdigest()
