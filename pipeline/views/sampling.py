@@ -274,18 +274,18 @@ def neighbour_table(anchors: list[View], k: int, rotation_weight: float) -> np.n
     return np.argsort(D, axis=1, kind="stable")[:, :k]
 
 
-def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
-                 neighbours: int, rotation_weight: float, max_translation: float, max_rotation_deg: float,
-                 max_tries: int, first_index: int = 0, source: str = "", progress: bool = False) -> list[View]:
-    """Up to ``count`` accepted novel views (rejection sampling); raises when none is accepted."""
-    table = neighbour_table(anchors, neighbours, rotation_weight)
+def _accept(propose, count: int, constraints: ViewConstraints, max_tries: int, first_index: int, label: str,
+            progress: bool) -> tuple[list[View], int, Counter]:
+    """Rejection sampling: ``propose()`` gives ``(anchor, R, t)`` (the anchor lends its camera)
+    until ``count`` views pass ``constraints`` or ``max_tries`` are spent; returns the accepted
+    views, the tries and the rejections by reason."""
     accepted: list[View] = []
     reasons: Counter = Counter()
-    bar = progress_bar(count, "sampling novel views", progress)
+    bar = progress_bar(count, label, progress)
     tries = 0
     while len(accepted) < count and tries < max_tries:
         tries += 1
-        anchor, R, t = propose_pose(anchors, table, rng, max_translation, max_rotation_deg)
+        anchor, R, t = propose()
         view = View(NOVEL_NAME_FORMAT.format(first_index + len(accepted)), anchor.camera, R, t,
                     camera_id=anchor.camera_id, kind="novel")
         reason = constraints.rejection(view)
@@ -295,11 +295,24 @@ def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, 
         else:
             reasons[reason] += 1
     bar.close()
+    return accepted, tries, reasons
+
+
+def _reasons(reasons: Counter) -> str:
+    return ", ".join(f"{n} {r}" for r, n in reasons.most_common())
+
+
+def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
+                 neighbours: int, rotation_weight: float, max_translation: float, max_rotation_deg: float,
+                 max_tries: int, first_index: int = 0, source: str = "", progress: bool = False) -> list[View]:
+    """Up to ``count`` accepted novel views (rejection sampling); raises when none is accepted."""
+    table = neighbour_table(anchors, neighbours, rotation_weight)
+    accepted, tries, reasons = _accept(lambda: propose_pose(anchors, table, rng, max_translation, max_rotation_deg),
+                                       count, constraints, max_tries, first_index, "sampling novel views", progress)
     if not accepted:
-        detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common())
         lo, hi = np.round(constraints.box_min, 3).tolist(), np.round(constraints.box_max, 3).tolist()
         raise InputError(source or "bounds", f"the bounds admit no novel view: all {tries} candidate poses "
-                         f"were rejected ({detail}); box {lo} .. {hi}, min distance "
+                         f"were rejected ({_reasons(reasons)}); box {lo} .. {hi}, min distance "
                          f"{constraints.min_distance}, min coverage {constraints.min_coverage}")
     return accepted
 
@@ -338,12 +351,8 @@ def sample_gap_poses(anchors: list[View], count: int, constraints: ViewConstrain
                          f"step longer than {gap_factor:g} x its median step (no gap to fill); "
                          "use 'neighbourhood' or a smaller novel.gap_factor")
     p = length / length.sum()
-    accepted: list[View] = []
-    reasons: Counter = Counter()
-    bar = progress_bar(count, "sampling novel views in the gaps", progress)
-    tries = 0
-    while len(accepted) < count and tries < max_tries:
-        tries += 1
+
+    def propose():
         i = int(idx[rng.choice(idx.size, p=p)])
         a, b = anchors[i], anchors[i + 1]
         alpha = float(rng.uniform())
@@ -352,20 +361,13 @@ def sample_gap_poses(anchors: list[View], count: int, constraints: ViewConstrain
         span = float(np.linalg.norm(b.centre - a.centre))
         R, t = perturb_pose(centre, R, rng, min(max_translation, GAP_PERTURBATION * span),
                             GAP_PERTURBATION * max_rotation_deg)
-        near = a if alpha < 0.5 else b
-        view = View(NOVEL_NAME_FORMAT.format(first_index + len(accepted)), near.camera, R, t,
-                    camera_id=near.camera_id, kind="novel")
-        reason = constraints.rejection(view)
-        if reason is None:
-            accepted.append(view)
-            bar.update(1)
-        else:
-            reasons[reason] += 1
-    bar.close()
+        return (a if alpha < 0.5 else b), R, t
+
+    accepted, tries, reasons = _accept(propose, count, constraints, max_tries, first_index,
+                                       "sampling novel views in the gaps", progress)
     if not accepted:
-        detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common())
         raise InputError(source or "bounds", f"the gaps admit no novel view: all {tries} candidate poses in the "
-                         f"{idx.size} gaps were rejected ({detail})")
+                         f"{idx.size} gaps were rejected ({_reasons(reasons)})")
     return accepted
 
 
