@@ -38,6 +38,8 @@ BAD_SETS = [
     ("scr.buffer.bogus=1", r"^unknown key scr\.buffer\.bogus \(known: image_height, .*\)$"),
     ("scr.buffer=5", r"^scr\.buffer: expected a table"),
     ("scr.lr_max=0", r"^scr\.lr_max: expected a number > 0, got 0\.0$"),
+    # the schema's bound is SamplingSettings' (a gap is longer than the median step): 1 fails here, not later
+    ("novel.gap_factor=1", r"^novel\.gap_factor: expected a number > 1, got 1\.0$"),
     ("scr.device=gpu", r"^scr\.device: expected a string matching"),
     ("render.refiner_options=3", r"^render\.refiner_options: expected a table, got 3$"),
     ("nosuch.key=1", r"unknown section nosuch \(known: scene, demo, "),

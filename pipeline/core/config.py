@@ -109,7 +109,7 @@ SCHEMA: dict[str, Key] = {
                                  "7-Scenes)", min=0),
     "novel.max_rotation_deg": Key(float, 10.0, "perturbation bound of the rotation (degrees)", min=0, max=180),
     "novel.gap_factor": Key(float, 3.0, "strategy gaps: a step between consecutive anchors is a gap when it is "
-                            "longer than this many times the median step (pose distance)", min=1.0),
+                            "longer than this many times the median step (pose distance)", gt=1.0),
     "novel.min_coverage": Key(float, 0.7, "keep a view only when the scene covers at least this share of the image "
                               "(mean accumulated opacity of the model). Formerly novel.min_opacity", min=0, max=1),
     "novel.seed": Key(int, 0, "random seed of the sampling", min=0),

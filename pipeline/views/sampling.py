@@ -128,14 +128,22 @@ def _random_unit_vector(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _centres_quats(views: list[View]) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array([v.centre for v in views]).reshape(-1, 3),
+            np.array([matrix_to_quat_wxyz(v.R) for v in views]).reshape(-1, 4))
+
+
+def _pose_distance(Ca, Qa, Cb, Qb, rotation_weight: float) -> np.ndarray:
+    """Pose-space distance of broadcastable centre (..., 3) / unit quaternion (..., 4) arrays:
+    centre distance + ``rotation_weight`` x rotation angle (rad)."""
+    cos_half = np.clip(np.abs(np.sum(Qa * Qb, axis=-1)), 0.0, 1.0)
+    return np.linalg.norm(Ca - Cb, axis=-1) + rotation_weight * 2.0 * np.arccos(cos_half)
+
+
 def pose_distances(views: list[View], rotation_weight: float) -> np.ndarray:
     """Pairwise pose-space distances: centre distance + ``rotation_weight`` x rotation angle (rad)."""
-    C = np.array([v.centre for v in views]).reshape(-1, 3)
-    Q = np.array([matrix_to_quat_wxyz(v.R) for v in views]).reshape(-1, 4)
-    dc = np.linalg.norm(C[:, None, :] - C[None, :, :], axis=-1)
-    cos_half = np.clip(np.abs(Q @ Q.T), 0.0, 1.0)
-    angle = 2.0 * np.arccos(cos_half)
-    return dc + rotation_weight * angle
+    C, Q = _centres_quats(views)
+    return _pose_distance(C[:, None], Q[:, None], C[None], Q[None], rotation_weight)
 
 
 # ---------------------------------------------------------------- constraints
@@ -324,11 +332,8 @@ def path_gaps(anchors: list[View], gap_factor: float, rotation_weight: float) ->
     (capture order) whose pose distance exceeds ``gap_factor`` times the median step."""
     if len(anchors) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
-    C = np.array([v.centre for v in anchors]).reshape(-1, 3)
-    Q = np.array([matrix_to_quat_wxyz(v.R) for v in anchors]).reshape(-1, 4)
-    dc = np.linalg.norm(np.diff(C, axis=0), axis=1)
-    angle = 2.0 * np.arccos(np.clip(np.abs(np.sum(Q[:-1] * Q[1:], axis=1)), 0.0, 1.0))
-    step = dc + rotation_weight * angle
+    C, Q = _centres_quats(anchors)
+    step = _pose_distance(C[:-1], Q[:-1], C[1:], Q[1:], rotation_weight)  # consecutive steps
     median = float(np.median(step))
     idx = np.flatnonzero(step > gap_factor * median) if median > 0 else np.flatnonzero(step > 0)
     return idx, step[idx]
