@@ -119,6 +119,11 @@ def test_a_thread_share_reaches_the_training_but_not_the_run_key(tmp_path, monke
     assert tasks["base_s1"].needs == ("upstream", "poi_s1") and tasks["poi_s1"].args[5] is True  # poi forks base
     assert not any(tasks[n].args[5] for n in ("base_s0", "por_s0"))
     assert [t.args[5] for t in ablation.ablation_tasks(ws, held, ["poi", "por"], [0])[1:]] == [False, False]
+    # por alone needs poi's kept count of its seed: poi comes with it (stored: reused), without forking base
+    alone = {t.name: t for t in ablation.ablation_tasks(ws, held, ["base", "por"], [1])}
+    assert list(alone) == ["upstream", "base_s1", "poi_s1", "por_s1"]
+    assert alone["por_s1"].needs == ("upstream", "poi_s1") and alone["base_s1"].needs == ("upstream",)
+    assert not alone["poi_s1"].args[5]
 
 
 def test_a_thread_share_below_one_is_refused_before_anything_runs(tmp_path):

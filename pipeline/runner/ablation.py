@@ -84,12 +84,17 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None
 
 def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds, threads: int | None = None) -> list[Task]:
     """The upstream stages (capture, 3DGS, novel views, renders: once, shared), then per seed the
-    runs in the order base, poi, por (it needs poi's kept count of the same seed), poa, poi_3dgs.
+    runs in the order base, poi, por (it needs poi's kept count of the same seed: asked for alone, por
+    brings poi with it), poa, poi_3dgs.
     With base and a poi run that holds the novel pixels until its gate, poi runs first and hands
     base its state at the gate (:class:`pipeline.scr.train.BaseFork`): base waits for poi of its
     seed and trains only the part after the gate, with the figures of a base run from the start.
     ``threads``: see :func:`run_ablation` (a task then asks its engine for that many CPUs)."""
     fork = "poi" in modes and forks_to_base(_run_config(cfg, "poi", 0, None), modes)
+    if "por" in modes and "poi" not in modes:  # por keeps as many novel pixels as poi of its seed
+        print("[ablation] por keeps as many random novel pixels as poi of the same seed keeps: poi runs too "
+              "(a stored poi_s<seed> result for these settings is reused)", flush=True)
+        modes = tuple(modes) + ("poi",)
     order = [m for m in (("poi", "base") if fork else ("base", "poi")) + ("por", "poa", "poi_3dgs") if m in modes]
     cpus, gpus = task_resources(with_threads(cfg, threads))
     tasks = [Task(UPSTREAM, run_upstream, (str(ws.root), cfg, threads), cpus=cpus, gpus=gpus, progress=str(ws.root))]
