@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     _engine_options(p)
     p.add_argument("--modes", default="base,poa,por,poi,poi_3dgs",
-                   help="poi_3dgs: PoI on the raw renders, when the novel views were refined")
+                   help="comma-separated; poi_3dgs: PoI on the raw renders, when the novel views were refined; "
+                        "por keeps as many random novel pixels as poi of its seed, so poi comes with it")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                    help="torch threads of each run instead of scr.threads: a share of the machine (e.g. two "
