@@ -133,17 +133,16 @@ def _centres_quats(views: list[View]) -> tuple[np.ndarray, np.ndarray]:
             np.array([matrix_to_quat_wxyz(v.R) for v in views]).reshape(-1, 4))
 
 
-def _pose_distance(Ca, Qa, Cb, Qb, rotation_weight: float) -> np.ndarray:
-    """Pose-space distance of broadcastable centre (..., 3) / unit quaternion (..., 4) arrays:
+def _pose_distance(centre_distance: np.ndarray, quat_dot: np.ndarray, rotation_weight: float) -> np.ndarray:
+    """Pose-space distance from the centres' distance and the unit quaternions' dot product:
     centre distance + ``rotation_weight`` x rotation angle (rad)."""
-    cos_half = np.clip(np.abs(np.sum(Qa * Qb, axis=-1)), 0.0, 1.0)
-    return np.linalg.norm(Ca - Cb, axis=-1) + rotation_weight * 2.0 * np.arccos(cos_half)
+    return centre_distance + rotation_weight * 2.0 * np.arccos(np.clip(np.abs(quat_dot), 0.0, 1.0))
 
 
 def pose_distances(views: list[View], rotation_weight: float) -> np.ndarray:
     """Pairwise pose-space distances: centre distance + ``rotation_weight`` x rotation angle (rad)."""
     C, Q = _centres_quats(views)
-    return _pose_distance(C[:, None], Q[:, None], C[None], Q[None], rotation_weight)
+    return _pose_distance(np.linalg.norm(C[:, None, :] - C[None, :, :], axis=-1), Q @ Q.T, rotation_weight)
 
 
 # ---------------------------------------------------------------- constraints
@@ -333,7 +332,8 @@ def path_gaps(anchors: list[View], gap_factor: float, rotation_weight: float) ->
     if len(anchors) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     C, Q = _centres_quats(anchors)
-    step = _pose_distance(C[:-1], Q[:-1], C[1:], Q[1:], rotation_weight)  # consecutive steps
+    step = _pose_distance(np.linalg.norm(np.diff(C, axis=0), axis=1), np.sum(Q[:-1] * Q[1:], axis=1),
+                          rotation_weight)  # the consecutive steps
     median = float(np.median(step))
     idx = np.flatnonzero(step > gap_factor * median) if median > 0 else np.flatnonzero(step > 0)
     return idx, step[idx]
