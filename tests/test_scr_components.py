@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pipeline.core.camera import camera_to_world_matrix, project_points
-from pipeline.io.datasets import load_7scenes, load_rgb
+from pipeline.io.datasets import load_7scenes, load_rgb, read_7scenes_depth
 from pipeline.scr.encoder import STRIDE, encode, load_encoder, resize_for_encoder, working_size
 from pipeline.core.errors import InputError
 from pipeline.scr.poi_filter import PoIFilter
@@ -53,6 +53,23 @@ def test_7scenes_missing_intrinsics_names_the_file(redkitchen, tmp_path):
     (tmp_path / "frame-000002.pose.txt").write_text("1 0 0\n")
     with pytest.raises(InputError, match="frame-000002.pose.txt"):
         load_7scenes(tmp_path)
+
+
+def test_7scenes_depth_reader_gives_metres_and_zero_where_invalid(redkitchen, tmp_path):
+    import cv2
+
+    raw = cv2.imread(str(redkitchen / "frame-000000.depth.png"), cv2.IMREAD_UNCHANGED)
+    d = read_7scenes_depth(redkitchen, "frame-000000.color.jpg")
+    assert d.shape == (480, 640) and d.dtype == np.float32
+    valid = (raw > 0) & (raw < 65535)
+    assert valid.mean() > 0.5 and (~valid).any()  # the real frame has holes
+    assert np.allclose(d[valid], raw[valid] / 1000.0)
+    assert (d[~valid] == 0).all()
+    assert 0.3 < np.median(d[valid]) < 4.0  # a kitchen seen from a hand-held camera, in metres
+    # a hand-made map: 0 and 65535 mm are invalid, 1234 mm is 1.234 m
+    cv2.imwrite(str(tmp_path / "frame-000007.depth.png"), np.array([[0, 1234, 65535]], np.uint16))
+    assert read_7scenes_depth(tmp_path, "frame-000007.color.jpg").tolist() == [[0.0, np.float32(1.234), 0.0]]
+    assert read_7scenes_depth(tmp_path, "frame-000009.color.jpg") is None  # no depth map
 
 
 # ------------------------------------------------------------------ encoders

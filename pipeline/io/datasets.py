@@ -129,25 +129,36 @@ def split_every(views: list[View], every: int, offset: int = 0) -> tuple[list[Vi
     return kept, rest
 
 
+def read_7scenes_depth(folder, view_name: str) -> np.ndarray | None:
+    """The 7-Scenes depth map of a colour frame (``frame-XXXXXX.depth.png`` beside
+    ``frame-XXXXXX.color.jpg``) in metres, 0 where invalid (0 and 65535 mm); None when the file is
+    missing or unreadable. The depth camera is not registered to the colour camera: a depth at
+    pixel (x, y) is near, not at, the colour pixel's point (as in the dataset)."""
+    import cv2
+
+    dpath = Path(folder) / view_name.replace(".color.jpg", ".depth.png").replace(".color.png", ".depth.png")
+    d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        return None
+    d = d.astype(np.float32) / 1000.0
+    d[(d <= 0) | (d >= 65.0)] = 0.0
+    return d
+
+
 def points_from_7scenes_depth(capture: Capture, views, n_points: int = 20000, seed: int = 0) -> int:
     """Give ``capture`` sparse points (for the 3DGS start) back-projected from the 7-Scenes depth
     maps of ``views`` (``frame-XXXXXX.depth.png``, millimetres, 0 and 65535 invalid). The depth
     camera is not registered to the colour camera, so positions and colours are approximate: a
     start for the optimisation, not geometry to trust. Returns the number of points (0 when no
     depth maps exist; the capture is then left without points)."""
-    import cv2
-
     from ..core.depth import sparse_points_from_depth
 
     folder = Path(capture.image_dir or capture.source)
     images, depths, used = [], [], []
     for v in views:
-        dpath = folder / v.name.replace(".color.jpg", ".depth.png").replace(".color.png", ".depth.png")
-        d = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+        d = read_7scenes_depth(folder, v.name)
         if d is None:
             continue
-        d = d.astype(np.float32) / 1000.0
-        d[(d <= 0) | (d >= 65.0)] = 0.0
         images.append(load_rgb(capture.image_path(v)))
         depths.append(d)
         used.append(v)
