@@ -90,6 +90,7 @@ def main(argv=None) -> int:
 
     import torch
 
+    from pipeline.core.camera import camera_centre
     from pipeline.gaussians.model import read_ply
     from pipeline.gaussians.render import render
     from pipeline.gaussians.train import load_image, psnr
@@ -126,9 +127,6 @@ def main(argv=None) -> int:
             r = render(model, view.camera, view.R, view.t, return_median_depth=True)
         return r, np.where(r["alpha"].numpy() > 0, r["median_depth"].numpy(), np.nan).astype(np.float32)
 
-    def centre_of(view):
-        return -np.asarray(view.R).T @ np.asarray(view.t)
-
     frames = load_7scenes(args.sensor).views if args.novel else []
 
     def proxy_depth(view, skip: str = ""):
@@ -136,7 +134,7 @@ def main(argv=None) -> int:
         pool = [f for f in frames if f.name != skip]
         near = [pool[i] for i in k_nearest_reference_views(view, pool, args.k)]
         return splat_depth([(sensor(f), f.camera, np.asarray(f.R), np.asarray(f.t)) for f in near],
-                           view.camera, view.R, view.t), float(np.linalg.norm(centre_of(view) - centre_of(near[0])))
+                           view.camera, view.R, view.t), float(np.linalg.norm(view.centre - near[0].centre))
 
     rows, proxy_rows = [], []
     for q in queries:
@@ -149,9 +147,8 @@ def main(argv=None) -> int:
         truth = sensor(q)
         splat_gs = splat_depth(geometry(refs), q.camera, q.R, q.t)
         splat_sensor = splat_depth(geometry(refs_sensor), q.camera, q.R, q.t)
-        centre = -np.asarray(q.R).T @ np.asarray(q.t)
         row = {"view": q.name, "psnr_raw": psnr(image, photo),
-               "nearest_reference_m": float(min(np.linalg.norm(centre + np.asarray(x.R).T @ np.asarray(x.t))
+               "nearest_reference_m": float(min(np.linalg.norm(q.centre - camera_centre(x.R, x.t))
                                                 for x in refs)),
                "depth_error": {"render_median": depth_error(median, truth),
                                "splat_references_gaussian": depth_error(splat_gs, truth),
@@ -194,7 +191,7 @@ def main(argv=None) -> int:
         for v in load_novel_views(ws):
             _, median = median_depth(v)
             proxy, dist = proxy_depth(v)
-            near_map = min(float(np.linalg.norm(centre_of(v) - centre_of(m))) for m in mapping)
+            near_map = min(float(np.linalg.norm(v.centre - m.centre)) for m in mapping)
             novel_rows.append({"view": v.name, "nearest_frame_m": dist, "nearest_mapping_m": near_map,
                                "render_vs_proxy": depth_error(median, proxy)})
             e = novel_rows[-1]["render_vs_proxy"]
