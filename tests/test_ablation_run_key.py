@@ -23,6 +23,7 @@ def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(
         run_key(ws, _run_config(cfg, "poi_3dgs", 0, None)),  # poi on the raw renders
         run_key(ws, _run_config({**cfg, "scr": {**cfg["scr"], "hold_novel_until_gate": True}}, "poi", 0, None)),
         run_key(ws, _run_config({**cfg, "evaluate": {"ransac": "cv2"}}, "poi", 0, None)),
+        run_key(ws, _run_config({**cfg, "scr": {**cfg["scr"], "warped_only": True}}, "poi", 0, None)),
     ]
     assert len(set(others + [key])) == len(others) + 1
     assert run_key(ws, _run_config(cfg, "por", 0, 100)) != run_key(ws, _run_config(cfg, "por", 0, 200))

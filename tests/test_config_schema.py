@@ -145,7 +145,7 @@ def test_scr_defaults_and_loss_constants_come_from_the_schema():
     from pipeline.scr.train import SCRConfig
 
     scr, buf = SCRConfig(), BufferConfig()
-    pipeline_only = {"scr.export_layers", "scr.use_refined"}  # read by the train stage itself
+    pipeline_only = {"scr.export_layers", "scr.use_refined", "scr.warped_only"}  # read by the train stage itself
     fields = {f"scr.{f.name}" for f in dataclasses.fields(SCRConfig) if f.name != "buffer"}
     bfields = {f"scr.buffer.{f.name}" for f in dataclasses.fields(BufferConfig)}
     assert fields | bfields | pipeline_only == {k for k in SCHEMA if k.startswith("scr.")}

@@ -187,6 +187,10 @@ SCHEMA: dict[str, Key] = {
                              optional=True),
     "scr.use_refined": Key(bool, True, "train on the Refined layer when an EXR has one; false: on the raw Gaussian "
                            "render (the ablation's 3dgs+poi)", optional=True),
+    "scr.warped_only": Key(bool, False, "novel pixels that the warp refiner left as the Gaussian render (WarpWeight 0) "
+                           "count as invalid, like transparent ones: a novel cell enters SCR when at least "
+                           "scr.buffer.alpha_threshold of it is opaque and warped (off: measured in docs/refine.md)",
+                           optional=True),
     # scr.buffer: the training buffer of frozen features (pipeline/scr/buffer.py)
     "scr.buffer.image_height": Key(int, 480, "SCR's working image height (px; ACE's 480); the pipeline uses the "
                                    "mapping images' height when smaller and this is unset", min=8, optional=True),

@@ -21,10 +21,10 @@ from ..runner.workspace import Workspace, write_json_atomic
 from ..scr.precision import precision_name
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
 
-# scr-section keys the stage reads itself: export_layers (write the PoI layers into the EXRs) and
+# scr-section keys the stage reads itself: export_layers (write the PoI layers into the EXRs),
 # use_refined (train on the Refined layer when an EXR has one; False: on the raw Gaussian render,
-# the ablation's 3dgs+poi).
-PIPELINE_ONLY_SCR_KEYS = ("export_layers", "use_refined")
+# the ablation's 3dgs+poi) and warped_only (the warp's unwarped pixels count as invalid).
+PIPELINE_ONLY_SCR_KEYS = ("export_layers", "use_refined", "warped_only")
 
 
 def scr_config(cfg: dict, capture: Capture | None = None) -> dict:
@@ -43,9 +43,11 @@ def scr_config(cfg: dict, capture: Capture | None = None) -> dict:
     return s
 
 
-def novel_view_images(ws: Workspace, use_refined: bool = True):
+def novel_view_images(ws: Workspace, use_refined: bool = True, warped_only: bool = False):
     """Novel views as SCR inputs: the refined render when present (and ``use_refined``), else the
-    Gaussian render (sRGB)."""
+    Gaussian render (sRGB), with the render's accumulated opacity as validity. ``warped_only``: the
+    pixels that the warp refiner left as the render (``WarpWeight`` 0) are invalid too (a view
+    without the layer, refined otherwise or not at all, keeps its opacity alone)."""
     from ..io.exr import read_view_exr
     from ..scr.buffer import ViewImage
 
@@ -57,9 +59,12 @@ def novel_view_images(ws: Workspace, use_refined: bool = True):
         exr = read_view_exr(path)
         beauty = exr.layer("Beauty")
         rgb = exr.training_rgb(use_refined)
-        alpha = beauty[..., 3] if beauty.shape[2] == 4 else None
+        alpha = np.asarray(beauty[..., 3], np.float32) if beauty.shape[2] == 4 else None
+        if warped_only and "WarpWeight" in exr.layers:
+            warped = (np.nan_to_num(np.asarray(exr.layers["WarpWeight"], np.float32)) > 0).astype(np.float32)
+            alpha = warped if alpha is None else alpha * warped
         img = (linear_to_srgb(np.asarray(rgb, np.float32)) * 255.0 + 0.5).astype(np.uint8)
-        out.append(ViewImage(v, img, None if alpha is None else np.asarray(alpha, np.float32)))
+        out.append(ViewImage(v, img, alpha))
     return out
 
 
@@ -102,7 +107,8 @@ def job(ctx: StageContext) -> dict:
     # checkpoints every tenth of the run (at least 50 iterations apart), so a killed job resumes
     sc.setdefault("checkpoint_every", max(50, int(sc.get("iterations", DEFAULTS["scr"]["iterations"])) // 10))
     use_refined = bool(cfg["scr"].get("use_refined", True))
-    novel = novel_view_images(ws, use_refined) if sc.get("mode", "poi") != "base" else []
+    warped_only = bool(cfg["scr"].get("warped_only", False))
+    novel = novel_view_images(ws, use_refined, warped_only) if sc.get("mode", "poi") != "base" else []
     depths = registered_depths(capture, mapping) if float(sc.get("depth_weight") or 0) > 0 else None
     fork = None
     if ctx.scr_fork:
