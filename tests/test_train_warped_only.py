@@ -2,11 +2,13 @@
 count as invalid for SCR, like transparent ones, so a novel cell enters the buffer only where at
 least ``scr.buffer.alpha_threshold`` of it is opaque and warped. Real EXR files written and read back."""
 import numpy as np
+import pytest
 
 from pipeline.core.camera import PinholeCamera
 from pipeline.core.capture import Capture, View, write_capture_json
-from pipeline.runner.workspace import Workspace
+from pipeline.core.config import ConfigError, build_config
 from pipeline.io.exr import write_view_exr
+from pipeline.runner.workspace import Workspace
 from pipeline.scr.buffer import cell_validity
 from pipeline.stages.train import novel_view_images
 
@@ -53,12 +55,8 @@ def test_warped_only_makes_the_unwarped_pixels_invalid_and_leaves_other_views_al
     assert cell_validity(every["warped"].valid, 0.5).sum() == 12
 
 
-def test_warped_only_is_a_config_key_that_reaches_the_train_stage():
-    from pipeline.core.config import ConfigError, build_config
-
+def test_warped_only_is_a_validated_config_key_off_by_default():
     assert build_config()["scr"].get("warped_only", False) is False
     assert build_config(overrides=["scr.warped_only=true"])["scr"]["warped_only"] is True
-    import pytest
-
     with pytest.raises(ConfigError, match=r"scr\.warped_only: expected true or false"):
         build_config(overrides=["scr.warped_only=maybe"])
