@@ -440,6 +440,13 @@ class ViewEXR:
         refined = self.layers.get("Refined") if use_refined else None
         return self.layer(BEAUTY)[..., :3] if refined is None else refined
 
+    @property
+    def warped(self) -> np.ndarray | None:
+        """``(H, W)`` bool: the pixels the warp refiner took from mapping photos (``WarpWeight`` > 0;
+        NaN counts as kept render); None when the file has no WarpWeight layer."""
+        weight = self.layers.get("WarpWeight")
+        return None if weight is None else np.nan_to_num(np.asarray(weight, np.float32)) > 0
+
     def layer(self, name: str) -> np.ndarray:
         """The layer ``name`` (as in :attr:`layers`); :class:`InputError` naming the file and the
         layers it has when it is missing, or when a known layer has the wrong number of channels
@@ -550,8 +557,8 @@ def inspect_exr(path) -> str:
         lines.append(f"  {layer}{f' [{stage}]' if stage else ''}: " + "; ".join(parts))
     if view.poi_fraction is not None:
         lines.append(f"  PoI fraction: {view.poi_fraction:.4f} ({view.poi_fraction * 100:.1f} % of pixels kept)")
-    if "WarpWeight" in view.layers:
-        warped = float((np.nan_to_num(np.asarray(view.layers["WarpWeight"], np.float32)) > 0).mean())
+    if view.warped is not None:
+        warped = float(view.warped.mean())
         lines.append(f"  warped from mapping photos: {warped * 100:.1f} % of pixels (the rest keep the render)")
     if "poiWarpReferences" in view.header:
         lines.append(f"  warp references (WarpSource index: name): {view.header['poiWarpReferences']}")

@@ -60,9 +60,9 @@ def novel_view_images(ws: Workspace, use_refined: bool = True, warped_only: bool
         beauty = exr.layer("Beauty")
         rgb = exr.training_rgb(use_refined)
         alpha = np.asarray(beauty[..., 3], np.float32) if beauty.shape[2] == 4 else None
-        if warped_only and "WarpWeight" in exr.layers:
-            warped = (np.nan_to_num(np.asarray(exr.layers["WarpWeight"], np.float32)) > 0).astype(np.float32)
-            alpha = warped if alpha is None else alpha * warped
+        warped = exr.warped if warped_only else None
+        if warped is not None:
+            alpha = warped.astype(np.float32) if alpha is None else alpha * warped
         img = (linear_to_srgb(np.asarray(rgb, np.float32)) * 255.0 + 0.5).astype(np.uint8)
         out.append(ViewImage(v, img, alpha))
     return out
