@@ -3,6 +3,9 @@ opens in the bpy module. Compared structurally (nodes, types, key values, links)
 """
 from __future__ import annotations
 
+import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -68,3 +71,49 @@ def test_load_inspect_group_reports_a_missing_template(fresh_bpy, tmp_path):
     with pytest.raises(InputError, match="compositor template not found") as exc:
         bc.load_inspect_group(tmp_path / "nowhere.blend")
     assert "nowhere.blend" in str(exc.value)
+
+
+LEGACY_WIRING = """
+import json, sys
+sys.path.insert(0, {root!r})
+from pipeline.blender import compositor as bc
+print("WIRING " + json.dumps(bc.describe_wiring(bc.build_legacy_inspect_group())))
+"""
+
+
+def legacy_wiring(command: list) -> dict:
+    proc = subprocess.run(command + [LEGACY_WIRING.format(root=str(ROOT))], capture_output=True, text=True, timeout=300)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("WIRING ")]
+    assert proc.returncode == 0 and lines, proc.stdout + proc.stderr
+    return json.loads(lines[0].removeprefix("WIRING "))
+
+
+def template_wiring(bpy) -> dict:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(str(TEMPLATE), link=False) as (src, dst):
+        dst.node_groups = [bc.INSPECT_GROUP_NAME]
+    wiring = json.loads(json.dumps(bc.describe_wiring(dst.node_groups[0])))
+    assert len(wiring["links"]) == 22 and "Heat Ramp" in wiring["nodes"]
+    return wiring
+
+
+def test_group_built_for_blender_34_computes_what_the_template_does(fresh_bpy):
+    """Blender 3.4 (Debian's, the legacy add-on) cannot read the 5.0 template, so the add-on builds the
+    group there from the older compositor nodes: the same nodes, maths, defaults and links."""
+    blender = shutil.which("blender")
+    if blender is None:
+        pytest.fail("no `blender` executable on PATH (Debian's blender 3.4 is expected here)")
+    legacy = legacy_wiring([blender, "-b", "--factory-startup", "--python-expr"])
+    template = template_wiring(fresh_bpy)
+    assert legacy["interface"] == template["interface"]
+    assert legacy["nodes"] == template["nodes"]
+    assert legacy["links"] == template["links"]
+
+
+def test_group_built_for_blender_4x_computes_what_the_template_does(fresh_bpy):
+    """The same under the bpy 4.x module (4.2-4.5 have the older compositor API too), named by
+    $POI_BPY4_PYTHON as in tests/test_addon_artist.py."""
+    python = os.environ.get("POI_BPY4_PYTHON", "")
+    if not python or not os.path.isfile(python):
+        pytest.skip("set $POI_BPY4_PYTHON to a Python with the bpy 4.x module to test the older compositor API")
+    assert legacy_wiring([python, "-c"]) == template_wiring(fresh_bpy)

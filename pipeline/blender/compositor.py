@@ -93,97 +93,150 @@ def _socket(sockets, key: str):
     raise KeyError(key)
 
 
-def build_inspect_group(name: str = INSPECT_GROUP_NAME):
-    """Create the "PoI Inspect" compositor node group in ``bpy.data`` and return it.
+class _Nodes:
+    """Node factories and socket lookups of the compositor API of Blender 5.0+ (shader nodes in
+    compositor trees); :class:`_LegacyNodes` has those of older Blender. :func:`_wire_inspect_group`
+    builds the one graph from either."""
 
-    Inputs: Image, POI, Depth, ReprojError (the EXR passes) plus display settings; outputs:
-    Overlay (beauty, rejected pixels in the overlay colour), Depth View, Error Heat Map, Rejected.
-    """
-    bpy = _bpy()
+    math_type = "ShaderNodeMath"
+    ramp_type = "ShaderNodeValToRGB"
+
+    def __init__(self, nodes):
+        self.nodes = nodes
+
+    def new(self, idname: str, node_name: str, location):
+        node = self.nodes.new(idname)
+        node.name = node.label = node_name
+        node.location = location
+        return node
+
+    def math(self, node_name, operation, location, clamp=False):
+        node = self.new(self.math_type, node_name, location)
+        node.operation = operation
+        node.use_clamp = clamp
+        return node
+
+    def mix(self, node_name, location):
+        node = self.new("ShaderNodeMix", node_name, location)
+        node.data_type = "RGBA"
+        node.blend_type = "MIX"
+        node.clamp_factor = True
+        return node
+
+    def mix_sockets(self, node):
+        """(factor, A, B) inputs and the result output of a colour mix."""
+        inputs = node.inputs
+        return (_socket(inputs, "Factor_Float"), _socket(inputs, "A_Color"), _socket(inputs, "B_Color"),
+                _socket(node.outputs, "Result_Color"))
+
+    def map_range(self, node_name, location):
+        node = self.new("ShaderNodeMapRange", node_name, location)
+        node.data_type = "FLOAT"
+        node.interpolation_type = "LINEAR"
+        node.clamp = True
+        return node
+
+    def map_range_sockets(self, node):
+        """(value, from min, from max, to min, to max) inputs and the result output of a map range."""
+        return (*(_socket(node.inputs, key) for key in ("Value", "From Min", "From Max", "To Min", "To Max")),
+                _socket(node.outputs, "Result"))
+
+
+class _LegacyNodes(_Nodes):
+    """The compositor nodes of Blender before 5.0 (3.4, 4.2-4.5)."""
+
+    math_type = "CompositorNodeMath"
+    ramp_type = "CompositorNodeValToRGB"
+
+    def mix(self, node_name, location):
+        node = self.new("CompositorNodeMixRGB", node_name, location)
+        node.blend_type = "MIX"
+        node.use_clamp = True
+        return node
+
+    def mix_sockets(self, node):
+        return node.inputs[0], node.inputs[1], node.inputs[2], node.outputs[0]
+
+    def map_range(self, node_name, location):
+        node = self.new("CompositorNodeMapRange", node_name, location)
+        node.use_clamp = True
+        return node
+
+    def map_range_sockets(self, node):
+        return (*(node.inputs[key] for key in ("Value", "From Min", "From Max", "To Min", "To Max")),
+                node.outputs[0])
+
+
+def _new_inspect_group(bpy, name: str):
+    """An empty compositor node group with the PoI Inspect interface (4.0+: ``group.interface``;
+    3.x: ``group.inputs`` / ``group.outputs``, without descriptions)."""
     group = bpy.data.node_groups.new(name, "CompositorNodeTree")
-    group.description = "PoI: beauty with rejected pixels overlaid, depth view, reprojection-error heat map"
+    if hasattr(group, "description"):
+        group.description = "PoI: beauty with rejected pixels overlaid, depth view, reprojection-error heat map"
+    interface = getattr(group, "interface", None)
     for sock_name, sock_type, default, lo, hi, doc in _GROUP_INPUTS:
-        item = group.interface.new_socket(sock_name, in_out="INPUT", socket_type=sock_type, description=doc)
+        item = (interface.new_socket(sock_name, in_out="INPUT", socket_type=sock_type, description=doc)
+                if interface is not None else group.inputs.new(sock_type, sock_name))
         item.default_value = default
         if lo is not None:
             item.min_value = lo
         if hi is not None:
             item.max_value = hi
     for sock_name, sock_type, doc in _GROUP_OUTPUTS:
-        group.interface.new_socket(sock_name, in_out="OUTPUT", socket_type=sock_type, description=doc)
+        if interface is not None:
+            interface.new_socket(sock_name, in_out="OUTPUT", socket_type=sock_type, description=doc)
+        else:
+            group.outputs.new(sock_type, sock_name)
+    return group
 
-    nodes, links = group.nodes, group.links
-    gin = nodes.new("NodeGroupInput")
-    gin.name, gin.location = "Group Input", (-900, 0)
-    gout = nodes.new("NodeGroupOutput")
-    gout.name, gout.location = "Group Output", (600, 0)
 
-    def math(node_name, operation, location, clamp=False):
-        node = nodes.new("ShaderNodeMath")
-        node.name = node.label = node_name
-        node.operation = operation
-        node.use_clamp = clamp
-        node.location = location
-        return node
-
-    def mix(node_name, location):
-        node = nodes.new("ShaderNodeMix")
-        node.name = node.label = node_name
-        node.data_type = "RGBA"
-        node.blend_type = "MIX"
-        node.clamp_factor = True
-        node.location = location
-        return node
-
-    def map_range(node_name, location):
-        node = nodes.new("ShaderNodeMapRange")
-        node.name = node.label = node_name
-        node.data_type = "FLOAT"
-        node.interpolation_type = "LINEAR"
-        node.clamp = True
-        node.location = location
-        _socket(node.inputs, "To Min").default_value = 0.0
-        _socket(node.inputs, "To Max").default_value = 1.0
-        return node
+def _wire_inspect_group(group, kit: _Nodes):
+    """Fill ``group`` with the PoI Inspect graph, nodes made by ``kit``; returns the group."""
+    links = group.links
+    gin = kit.new("NodeGroupInput", "Group Input", (-900, 0))
+    gout = kit.new("NodeGroupOutput", "Group Output", (600, 0))
 
     # Overlay: factor = (1 - POI) * opacity; mix(beauty, overlay colour, factor).
-    rejected = math("Rejected", "SUBTRACT", (-600, 300), clamp=True)
+    rejected = kit.math("Rejected", "SUBTRACT", (-600, 300), clamp=True)
     rejected.inputs[0].default_value = 1.0
     links.new(gin.outputs["POI"], rejected.inputs[1])
-    factor = math("Overlay Factor", "MULTIPLY", (-400, 300), clamp=True)
+    factor = kit.math("Overlay Factor", "MULTIPLY", (-400, 300), clamp=True)
     links.new(rejected.outputs[0], factor.inputs[0])
     links.new(gin.outputs["Overlay Opacity"], factor.inputs[1])
-    overlay = mix("Overlay Mix", (-150, 300))
-    links.new(factor.outputs[0], _socket(overlay.inputs, "Factor_Float"))
-    links.new(gin.outputs["Image"], _socket(overlay.inputs, "A_Color"))
-    links.new(gin.outputs["Overlay Colour"], _socket(overlay.inputs, "B_Color"))
-    links.new(_socket(overlay.outputs, "Result_Color"), gout.inputs["Overlay"])
+    overlay = kit.mix("Overlay Mix", (-150, 300))
+    fac, a, b, result = kit.mix_sockets(overlay)
+    links.new(factor.outputs[0], fac)
+    links.new(gin.outputs["Image"], a)
+    links.new(gin.outputs["Overlay Colour"], b)
+    links.new(result, gout.inputs["Overlay"])
     links.new(rejected.outputs[0], gout.inputs["Rejected"])
 
     # Depth view: (depth - near) / (far - near), clamped to [0, 1].
-    depth = map_range("Depth Range", (-400, 0))
-    links.new(gin.outputs["Depth"], _socket(depth.inputs, "Value"))
-    links.new(gin.outputs["Depth Near"], _socket(depth.inputs, "From Min"))
-    links.new(gin.outputs["Depth Far"], _socket(depth.inputs, "From Max"))
-    links.new(_socket(depth.outputs, "Result"), gout.inputs["Depth View"])
+    depth = kit.map_range("Depth Range", (-400, 0))
+    value, from_min, from_max, to_min, to_max, result = kit.map_range_sockets(depth)
+    to_min.default_value, to_max.default_value = 0.0, 1.0
+    links.new(gin.outputs["Depth"], value)
+    links.new(gin.outputs["Depth Near"], from_min)
+    links.new(gin.outputs["Depth Far"], from_max)
+    links.new(result, gout.inputs["Depth View"])
 
     # Heat map. NaN (never evaluated) must not reach the mix: NaN * 0 is still NaN. MINIMUM
     # returns its finite operand when the first one is NaN, so the ramp sees a finite value, and
     # "Evaluated" (COMPARE x with x: 0 for NaN) picks the dark grey for those pixels.
-    evaluated = math("Evaluated", "COMPARE", (-600, -300))
+    evaluated = kit.math("Evaluated", "COMPARE", (-600, -300))
     links.new(gin.outputs["ReprojError"], evaluated.inputs[0])
     links.new(gin.outputs["ReprojError"], evaluated.inputs[1])
     evaluated.inputs[2].default_value = 0.0
-    finite = math("Finite Error", "MINIMUM", (-600, -500))
+    finite = kit.math("Finite Error", "MINIMUM", (-600, -500))
     links.new(gin.outputs["ReprojError"], finite.inputs[0])
     links.new(gin.outputs["Error Max"], finite.inputs[1])
-    error = map_range("Error Range", (-400, -450))
-    links.new(finite.outputs[0], _socket(error.inputs, "Value"))
-    _socket(error.inputs, "From Min").default_value = 0.0
-    links.new(gin.outputs["Error Max"], _socket(error.inputs, "From Max"))
-    ramp = nodes.new("ShaderNodeValToRGB")
-    ramp.name = ramp.label = "Heat Ramp"
-    ramp.location = (-200, -450)
+    error = kit.map_range("Error Range", (-400, -450))
+    value, from_min, from_max, to_min, to_max, error_result = kit.map_range_sockets(error)
+    to_min.default_value, to_max.default_value = 0.0, 1.0
+    links.new(finite.outputs[0], value)
+    from_min.default_value = 0.0
+    links.new(gin.outputs["Error Max"], from_max)
+    ramp = kit.new(kit.ramp_type, "Heat Ramp", (-200, -450))
     elements = ramp.color_ramp.elements
     while len(elements) < len(HEAT_RAMP):
         elements.new(0.5)
@@ -191,13 +244,24 @@ def build_inspect_group(name: str = INSPECT_GROUP_NAME):
         element.position = position
         element.color = colour
     ramp.color_ramp.interpolation = "LINEAR"
-    links.new(_socket(error.outputs, "Result"), ramp.inputs[0])
-    heat = mix("Heat Mix", (100, -300))
-    links.new(evaluated.outputs[0], _socket(heat.inputs, "Factor_Float"))
-    _socket(heat.inputs, "A_Color").default_value = NO_ERROR_COLOUR
-    links.new(ramp.outputs["Color"], _socket(heat.inputs, "B_Color"))
-    links.new(_socket(heat.outputs, "Result_Color"), gout.inputs["Error Heat Map"])
+    links.new(error_result, ramp.inputs[0])
+    heat = kit.mix("Heat Mix", (100, -300))
+    fac, a, b, result = kit.mix_sockets(heat)
+    links.new(evaluated.outputs[0], fac)
+    a.default_value = NO_ERROR_COLOUR
+    links.new(ramp.outputs[0], b)
+    links.new(result, gout.inputs["Error Heat Map"])
     return group
+
+
+def build_inspect_group(name: str = INSPECT_GROUP_NAME):
+    """Create the "PoI Inspect" compositor node group in ``bpy.data`` and return it.
+
+    Inputs: Image, POI, Depth, ReprojError (the EXR passes) plus display settings; outputs:
+    Overlay (beauty, rejected pixels in the overlay colour), Depth View, Error Heat Map, Rejected.
+    """
+    group = _new_inspect_group(_bpy(), name)
+    return _wire_inspect_group(group, _Nodes(group.nodes))
 
 
 def _value(v):
@@ -248,6 +312,55 @@ def describe_node_tree(tree) -> dict:
         [l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier] for l in tree.links
     )
     return {"name": tree.name, "type": tree.bl_idname, "interface": interface, "nodes": nodes, "links": links}
+
+
+def _available(sockets) -> list:
+    return [s for s in sockets if getattr(s, "enabled", True) and not getattr(s, "is_unavailable", False)]
+
+
+def describe_wiring(tree) -> dict:
+    """What a node group computes, in terms both compositor APIs share (Blender 3.4 to 5.x).
+
+    Nodes by name with their kind (math operation and clamp, mix, map range, colour-ramp stops);
+    links with sockets named by their position among the node's available sockets (the group's
+    own inputs and outputs by name); unlinked available inputs' default values by position. The
+    5.0 group and the one built for older Blender describe alike when they compute the same.
+    """
+    def kind(node):
+        idname = node.bl_idname
+        if idname in ("NodeGroupInput", "NodeGroupOutput"):
+            return idname
+        if idname.endswith("Math"):
+            return ["math", node.operation, bool(node.use_clamp)]
+        if idname.endswith(("Mix", "MixRGB")):
+            return ["mix", node.blend_type]
+        if idname.endswith("MapRange"):
+            return ["map_range"]
+        if idname.endswith("ValToRGB"):
+            return ["ramp", node.color_ramp.interpolation,
+                    [[_value(e.position), _value(list(e.color))] for e in node.color_ramp.elements]]
+        return [idname]
+
+    def end(node, socket, sockets):
+        if node.bl_idname in ("NodeGroupInput", "NodeGroupOutput"):
+            return socket.name
+        return [s.as_pointer() for s in _available(sockets)].index(socket.as_pointer())
+
+    nodes = {}
+    for node in tree.nodes:
+        defaults = {i: _value(s.default_value) for i, s in enumerate(_available(node.inputs))
+                    if not s.is_linked and hasattr(s, "default_value")}
+        nodes[node.name] = {"kind": kind(node), "defaults": defaults}
+    links = sorted([l.from_node.name, end(l.from_node, l.from_socket, l.from_node.outputs),
+                    l.to_node.name, end(l.to_node, l.to_socket, l.to_node.inputs)] for l in tree.links)
+    if getattr(tree, "interface", None) is not None:
+        items = [(i, i.in_out) for i in tree.interface.items_tree if getattr(i, "item_type", "SOCKET") == "SOCKET"]
+    else:  # before 4.0
+        items = [(i, "INPUT") for i in tree.inputs] + [(i, "OUTPUT") for i in tree.outputs]
+    interface = [[item.name, in_out, *(_value(getattr(item, prop, None))
+                                       for prop in ("default_value", "min_value", "max_value"))]
+                 for item, in_out in sorted(items, key=lambda pair: pair[1] != "INPUT")]  # inputs first
+    return {"interface": interface, "nodes": nodes, "links": [[str(x) for x in link] for link in links]}
 
 
 def save_template(path=TEMPLATE_PATH) -> Path:
@@ -338,8 +451,8 @@ def open_exr_in_compositor(exr_path, *, scene=None, view: str = "Overlay", templ
     return tree
 
 
-def _fill_view_tree(tree, image, group, view: str, exr_path: Path) -> None:
-    tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+def _add_exr_and_group(tree, image, group, exr_path: Path):
+    """An Image node with the view EXR wired into a "PoI Inspect" group node; returns the group node."""
     image_node = tree.nodes.new("CompositorNodeImage")
     image_node.name = image_node.label = "PoI EXR"
     image_node.image = image
@@ -352,18 +465,26 @@ def _fill_view_tree(tree, image, group, view: str, exr_path: Path) -> None:
     group_node.name = "PoI Inspect"
     group_node.node_tree = group
     group_node.location = (0, 0)
-    out = tree.nodes.new("NodeGroupOutput")
-    out.name = "Group Output"
-    out.location = (300, 0)
     tree.links.new(beauty, group_node.inputs["Image"])
     for pass_name, input_name in PASS_INPUTS.items():
         if pass_name != "Image" and pass_name in passes:
             tree.links.new(passes[pass_name], group_node.inputs[input_name])
-    tree.links.new(group_node.outputs[view], out.inputs[0])
-    viewer = tree.nodes.new("CompositorNodeViewer")  # the compositor editor's backdrop
-    viewer.name = "Viewer"
-    viewer.location = (300, -200)
-    tree.links.new(group_node.outputs[view], viewer.inputs[0])
+    return group_node
+
+
+def _show(tree, socket, output_type: str, output_name: str) -> None:
+    """``socket`` at the tree's output node (``output_type``) and at a Viewer (the editor's backdrop)."""
+    for idname, node_name, location in ((output_type, output_name, (300, 0)), ("CompositorNodeViewer", "Viewer", (300, -200))):
+        node = tree.nodes.new(idname)
+        node.name = node_name
+        node.location = location
+        tree.links.new(socket, node.inputs[0])
+
+
+def _fill_view_tree(tree, image, group, view: str, exr_path: Path) -> None:
+    tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    group_node = _add_exr_and_group(tree, image, group, exr_path)
+    _show(tree, group_node.outputs[view], "NodeGroupOutput", "Group Output")
 
 
 def _in_blender() -> bool:
@@ -465,102 +586,10 @@ def render_inspect_png(exr_path, png_path, *, view: str = "Overlay", scene=None,
 # ---------------------------------------------------------------- Blender before 5.0
 
 def build_legacy_inspect_group(name: str = INSPECT_GROUP_NAME):
-    """The "PoI Inspect" group with the compositor nodes of Blender before 5.0 (same inputs,
-    outputs and maths as :func:`build_inspect_group`)."""
-    bpy = _bpy(legacy_ok=True)
-    group = bpy.data.node_groups.new(name, "CompositorNodeTree")
-    interface = getattr(group, "interface", None)  # 4.0+; 3.x has group.inputs / group.outputs
-    for sock_name, sock_type, default, lo, hi, _doc in _GROUP_INPUTS:
-        item = (interface.new_socket(sock_name, in_out="INPUT", socket_type=sock_type) if interface is not None
-                else group.inputs.new(sock_type, sock_name))
-        item.default_value = default
-        if lo is not None:
-            item.min_value = lo
-        if hi is not None:
-            item.max_value = hi
-    for sock_name, sock_type, _doc in _GROUP_OUTPUTS:
-        if interface is not None:
-            interface.new_socket(sock_name, in_out="OUTPUT", socket_type=sock_type)
-        else:
-            group.outputs.new(sock_type, sock_name)
-    nodes, links = group.nodes, group.links
-    gin = nodes.new("NodeGroupInput")
-    gin.location = (-900, 0)
-    gout = nodes.new("NodeGroupOutput")
-    gout.location = (600, 0)
-
-    def math(node_name, operation, location, clamp=False):
-        node = nodes.new("CompositorNodeMath")
-        node.name = node.label = node_name
-        node.operation = operation
-        node.use_clamp = clamp
-        node.location = location
-        return node
-
-    def mix(node_name, location):
-        node = nodes.new("CompositorNodeMixRGB")
-        node.name = node.label = node_name
-        node.blend_type = "MIX"
-        node.use_clamp = True
-        node.location = location
-        return node
-
-    def map_range(node_name, location):
-        node = nodes.new("CompositorNodeMapRange")
-        node.name = node.label = node_name
-        node.use_clamp = True
-        node.location = location
-        node.inputs["To Min"].default_value = 0.0
-        node.inputs["To Max"].default_value = 1.0
-        return node
-
-    rejected = math("Rejected", "SUBTRACT", (-600, 300), clamp=True)
-    rejected.inputs[0].default_value = 1.0
-    links.new(gin.outputs["POI"], rejected.inputs[1])
-    factor = math("Overlay Factor", "MULTIPLY", (-400, 300), clamp=True)
-    links.new(rejected.outputs[0], factor.inputs[0])
-    links.new(gin.outputs["Overlay Opacity"], factor.inputs[1])
-    overlay = mix("Overlay Mix", (-150, 300))
-    links.new(factor.outputs[0], overlay.inputs[0])
-    links.new(gin.outputs["Image"], overlay.inputs[1])
-    links.new(gin.outputs["Overlay Colour"], overlay.inputs[2])
-    links.new(overlay.outputs[0], gout.inputs["Overlay"])
-    links.new(rejected.outputs[0], gout.inputs["Rejected"])
-
-    depth = map_range("Depth Range", (-400, 0))
-    links.new(gin.outputs["Depth"], depth.inputs["Value"])
-    links.new(gin.outputs["Depth Near"], depth.inputs["From Min"])
-    links.new(gin.outputs["Depth Far"], depth.inputs["From Max"])
-    links.new(depth.outputs[0], gout.inputs["Depth View"])
-
-    evaluated = math("Evaluated", "COMPARE", (-600, -300))
-    links.new(gin.outputs["ReprojError"], evaluated.inputs[0])
-    links.new(gin.outputs["ReprojError"], evaluated.inputs[1])
-    evaluated.inputs[2].default_value = 0.0
-    finite = math("Finite Error", "MINIMUM", (-600, -500))
-    links.new(gin.outputs["ReprojError"], finite.inputs[0])
-    links.new(gin.outputs["Error Max"], finite.inputs[1])
-    error = map_range("Error Range", (-400, -450))
-    links.new(finite.outputs[0], error.inputs["Value"])
-    error.inputs["From Min"].default_value = 0.0
-    links.new(gin.outputs["Error Max"], error.inputs["From Max"])
-    ramp = nodes.new("CompositorNodeValToRGB")
-    ramp.name = ramp.label = "Heat Ramp"
-    ramp.location = (-200, -450)
-    elements = ramp.color_ramp.elements
-    while len(elements) < len(HEAT_RAMP):
-        elements.new(0.5)
-    for element, (position, colour) in zip(elements, HEAT_RAMP):
-        element.position = position
-        element.color = colour
-    ramp.color_ramp.interpolation = "LINEAR"
-    links.new(error.outputs[0], ramp.inputs[0])
-    heat = mix("Heat Mix", (100, -300))
-    links.new(evaluated.outputs[0], heat.inputs[0])
-    heat.inputs[1].default_value = NO_ERROR_COLOUR
-    links.new(ramp.outputs[0], heat.inputs[2])
-    links.new(heat.outputs[0], gout.inputs["Error Heat Map"])
-    return group
+    """The "PoI Inspect" group with the compositor nodes of Blender before 5.0: the same graph as
+    :func:`build_inspect_group` (:func:`describe_wiring` of the two is equal; tested under 3.4)."""
+    group = _new_inspect_group(_bpy(legacy_ok=True), name)
+    return _wire_inspect_group(group, _LegacyNodes(group.nodes))
 
 
 def _open_legacy(scene, image, group, view: str, exr_path: Path):
@@ -569,27 +598,6 @@ def _open_legacy(scene, image, group, view: str, exr_path: Path):
     tree = scene.node_tree
     for node in list(tree.nodes):
         tree.nodes.remove(node)
-    image_node = tree.nodes.new("CompositorNodeImage")
-    image_node.name = image_node.label = "PoI EXR"
-    image_node.image = image
-    image_node.location = (-400, 0)
-    passes = {s.name: s for s in image_node.outputs if s.enabled}
-    beauty = passes.get("Combined") or passes.get("Image")
-    if beauty is None:
-        raise InputError(exr_path, "has no beauty (R, G, B) layer for the compositor")
-    group_node = tree.nodes.new("CompositorNodeGroup")
-    group_node.name = "PoI Inspect"
-    group_node.node_tree = group
-    tree.links.new(beauty, group_node.inputs["Image"])
-    for pass_name, input_name in PASS_INPUTS.items():
-        if pass_name != "Image" and pass_name in passes:
-            tree.links.new(passes[pass_name], group_node.inputs[input_name])
-    composite = tree.nodes.new("CompositorNodeComposite")
-    composite.name = "Composite"
-    composite.location = (300, 0)
-    tree.links.new(group_node.outputs[view], composite.inputs[0])
-    viewer = tree.nodes.new("CompositorNodeViewer")
-    viewer.name = "Viewer"
-    viewer.location = (300, -200)
-    tree.links.new(group_node.outputs[view], viewer.inputs[0])
+    group_node = _add_exr_and_group(tree, image, group, exr_path)
+    _show(tree, group_node.outputs[view], "CompositorNodeComposite", "Composite")
     return tree
