@@ -1,11 +1,20 @@
-"""What several ``ops_*`` modules share: the job-state fields of a job slot and the way an operator
-reports a pipeline error. Registers nothing itself."""
+"""What several ``ops_*`` modules share: where the PoI panels sit, the job-state fields of a job
+slot and the way an operator reports a pipeline error. Registers nothing itself."""
 from __future__ import annotations
 
 import functools
 
 from ..pipeline.blender import jobs as blender_jobs
 from ..pipeline.core.errors import PoIError
+
+
+class SidebarPanel:
+    """Mix-in for the PoI panels: the 3D viewport's sidebar (N), tab "PoI"; each panel sets its
+    ``bl_label``, ``bl_idname`` and ``bl_order`` (top to bottom)."""
+
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "PoI"
 
 
 class JobSlotProperties:

@@ -8,7 +8,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import capture as blender_capture
-from .common import report_poi_errors
+from .common import SidebarPanel, report_poi_errors
 
 try:
     from bpy_extras.io_utils import ImportHelper
@@ -132,12 +132,9 @@ class POI_OT_export_colmap(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class POI_PT_capture(bpy.types.Panel):
+class POI_PT_capture(SidebarPanel, bpy.types.Panel):
     bl_label = "Capture"
     bl_idname = "POI_PT_capture"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 0
 
     def draw(self, context):

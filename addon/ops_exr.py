@@ -10,7 +10,7 @@ import bpy
 from bpy.props import EnumProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import compositor as blender_compositor
-from .common import report_poi_errors
+from .common import SidebarPanel, report_poi_errors
 from .preferences import get_preferences
 
 EXR_PATH_PROPERTY = "poi_exr_path"
@@ -88,12 +88,9 @@ class POI_OT_inspect_exr(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class POI_PT_exr(bpy.types.Panel):
+class POI_PT_exr(SidebarPanel, bpy.types.Panel):
     bl_label = "View EXR"
     bl_idname = "POI_PT_exr"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 5
 
     def draw(self, context):

@@ -9,7 +9,7 @@ import bpy
 from bpy.props import StringProperty
 
 from ..pipeline.blender import gaussians as blender_gaussians
-from .common import report_poi_errors
+from .common import SidebarPanel, report_poi_errors
 from .preferences import job_python_preference
 
 try:
@@ -94,12 +94,9 @@ class POI_OT_preview_gaussians(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class POI_PT_gaussians(bpy.types.Panel):
+class POI_PT_gaussians(SidebarPanel, bpy.types.Panel):
     bl_label = "Gaussians"
     bl_idname = "POI_PT_gaussians"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 1
 
     def draw(self, context):

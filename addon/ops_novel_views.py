@@ -14,7 +14,7 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
                        StringProperty)
 
 from ..pipeline.core.config import DEFAULTS
-from .common import JobSlotProperties, report_poi_errors
+from .common import JobSlotProperties, SidebarPanel, report_poi_errors
 from .preferences import job_python_preference
 
 FISHER_JOB_KIND = "fisher_views"  # pipeline.blender.novel_views.FISHER_JOB_KIND
@@ -230,12 +230,9 @@ class POI_OT_novel_export(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class POI_PT_novel_views(bpy.types.Panel):
+class POI_PT_novel_views(SidebarPanel, bpy.types.Panel):
     bl_label = "Novel Views"
     bl_idname = "POI_PT_novel_views"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 2
 
     def draw(self, context):

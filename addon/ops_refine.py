@@ -13,7 +13,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, Po
 
 from ..pipeline.views import refine
 from ..pipeline.core.errors import PoIError, StageError
-from .common import report_poi_errors
+from .common import SidebarPanel, report_poi_errors
 from .preferences import get_preferences
 
 
@@ -121,12 +121,9 @@ def _wrapped(layout, text: str, width: int = 48, icon: str = "NONE"):
         col.label(text=line, icon=icon if i == 0 else "NONE")
 
 
-class POI_PT_refine(bpy.types.Panel):
+class POI_PT_refine(SidebarPanel, bpy.types.Panel):
     bl_label = "Refine"
     bl_idname = "POI_PT_refine"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 3
 
     def draw(self, context):

@@ -14,7 +14,7 @@ from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import jobs as blender_jobs
 from ..pipeline.core.config import DEFAULTS
-from .common import JobSlotProperties, report_poi_errors
+from .common import JobSlotProperties, SidebarPanel, report_poi_errors
 from .preferences import get_preferences, job_python_preference
 
 MODES = [
@@ -157,12 +157,9 @@ class POI_OT_train_resume(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class POI_PT_train(bpy.types.Panel):
+class POI_PT_train(SidebarPanel, bpy.types.Panel):
     bl_label = "Train"
     bl_idname = "POI_PT_train"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 4
 
     def draw(self, context):

@@ -10,7 +10,7 @@ import json
 import bpy
 from bpy.props import StringProperty
 
-from .common import report_poi_errors
+from .common import SidebarPanel, report_poi_errors
 
 RESULTS_PROP = "poi_results"  # pipeline.blender.workspace.RESULTS_PROP
 WORKSPACE_PROP = "poi_workspace"
@@ -68,12 +68,9 @@ def _fmt(x: float, digits: int) -> str:
     return "inf" if x == float("inf") else f"{x:.{digits}f}"
 
 
-class POI_PT_results(bpy.types.Panel):
+class POI_PT_results(SidebarPanel, bpy.types.Panel):
     bl_label = "Results"
     bl_idname = "POI_PT_results"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PoI"
     bl_order = 6
 
     def draw(self, context):

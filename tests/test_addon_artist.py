@@ -201,6 +201,7 @@ RESULT["panel"] = [x for x in panel if not x.startswith(("label:", "op:"))]
 RESULT["import_helper"] = issubclass(ops_colmap.POI_OT_import_colmap, ImportHelper)
 panels = [getattr(bpy.types, n) for n in dir(bpy.types) if n.startswith("POI_PT_")]
 RESULT["order"] = [p.bl_label for p in sorted(panels, key=lambda p: p.bl_order)]
+RESULT["places"] = sorted({(p.bl_space_type, p.bl_region_type, p.bl_category) for p in panels})
 RESULT["preview_poll"] = bpy.types.POI_OT_preview_gaussians.poll(bpy.context)
 RESULT["preview_reason"] = ops_gaussians.preview_unavailable_reason(bpy.context)
 RESULT["problems"] = sys.modules[MODULE + ".addon.preferences"].dependency_problems()
@@ -223,6 +224,7 @@ def test_import_options_in_file_browser_panel_order_and_reasons(tmp_path):
     assert r["import_helper"] and r["dialog"] == r["panel"], r
     assert {"image_dir", "up_axis", "background_images", "point_cloud", "undistort", "centre"} <= set(r["dialog"])
     assert r["order"] == ["Capture", "Gaussians", "Novel Views", "Refine", "Train", "View EXR", "Results"], r
+    assert r["places"] == [["VIEW_3D", "UI", "PoI"]], r  # all in the viewport sidebar's PoI tab
     assert r["preview_poll"] is False and "Gaussian model" in r["preview_reason"], r
     assert r["problems"] == [] and r["missing"] == {}, r
     assert not any("DRAW FAILED" in x for x in r["labels"]), r["labels"]

@@ -157,8 +157,11 @@ def _switch_sidebar_to_poi(display: str, x: int, y: int, tabs_x: int, top: int) 
     subprocess.run(["xdotool", "mousemove", "700", "500"], env=env, timeout=30)
     subprocess.run(["xdotool", "key", "Escape"], env=env, timeout=30)  # the first-run splash
     time.sleep(0.5)
-    subprocess.run(["xdotool", "mousemove", str(tabs_x), str(top + 153), "click", "1"], env=env, timeout=30)
-    time.sleep(0.5)
+    # hover first: Blender takes a click only in the region the pointer has been seen in
+    subprocess.run(["xdotool", "mousemove", str(tabs_x), str(top + 153)], env=env, timeout=30)
+    time.sleep(1.0)
+    subprocess.run(["xdotool", "click", "1"], env=env, timeout=30)
+    time.sleep(1.0)
     subprocess.run(["xdotool", "mousemove", str(x), str(y)], env=env, timeout=30)
     time.sleep(0.5)
 
