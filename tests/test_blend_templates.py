@@ -97,6 +97,7 @@ def template_wiring(bpy) -> dict:
     return wiring
 
 
+@pytest.mark.blender_binary
 def test_group_built_for_blender_34_computes_what_the_template_does(fresh_bpy):
     """Blender 3.4 (Debian's, the legacy add-on) cannot read the 5.0 template, so the add-on builds the
     group there from the older compositor nodes: the same nodes, maths, defaults and links."""
