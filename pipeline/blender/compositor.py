@@ -82,13 +82,18 @@ def legacy_compositor() -> bool:
     return tuple(bpy.app.version) < MIN_BLENDER
 
 
+def _available(sockets) -> list:
+    """The sockets a node shows (enabled and available)."""
+    return [s for s in sockets if getattr(s, "enabled", True) and not getattr(s, "is_unavailable", False)]
+
+
 def _socket(sockets, key: str):
     """A node socket by identifier, else by name among the available sockets."""
     for s in sockets:
         if s.identifier == key:
             return s
-    for s in sockets:
-        if s.name == key and getattr(s, "enabled", True) and not getattr(s, "is_unavailable", False):
+    for s in _available(sockets):
+        if s.name == key:
             return s
     raise KeyError(key)
 
@@ -312,10 +317,6 @@ def describe_node_tree(tree) -> dict:
         [l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier] for l in tree.links
     )
     return {"name": tree.name, "type": tree.bl_idname, "interface": interface, "nodes": nodes, "links": links}
-
-
-def _available(sockets) -> list:
-    return [s for s in sockets if getattr(s, "enabled", True) and not getattr(s, "is_unavailable", False)]
 
 
 def describe_wiring(tree) -> dict:

@@ -557,8 +557,9 @@ def inspect_exr(path) -> str:
         lines.append(f"  {layer}{f' [{stage}]' if stage else ''}: " + "; ".join(parts))
     if view.poi_fraction is not None:
         lines.append(f"  PoI fraction: {view.poi_fraction:.4f} ({view.poi_fraction * 100:.1f} % of pixels kept)")
-    if view.warped is not None:
-        warped = float(view.warped.mean())
+    warped = view.warped
+    if warped is not None:
+        warped = float(warped.mean())
         lines.append(f"  warped from mapping photos: {warped * 100:.1f} % of pixels (the rest keep the render)")
     if "poiWarpReferences" in view.header:
         lines.append(f"  warp references (WarpSource index: name): {view.header['poiWarpReferences']}")
