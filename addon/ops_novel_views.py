@@ -38,6 +38,8 @@ STRATEGY_ITEMS = [
     ("neighbourhood", "Neighbourhood", "Dense captures: interpolate between neighbouring poses and perturb"),
     ("gaps", "Gaps", "Captures with holes in their path: fill the longest jumps between consecutive cameras "
                      "(name order)"),
+    ("gaps+neighbourhood", "Gaps + Neighbourhood", "Half the views in the gaps of the path, half around the "
+                                                   "cameras"),
     ("fisher", "Fisher (FisherRF)", "Sparse captures: pick views of highest expected information gain "
                                     "(needs a Gaussian model; runs as a background job)"),
 ]
@@ -251,7 +253,10 @@ class POI_PT_novel_views(SidebarPanel, bpy.types.Panel):
             col.label(text="Jobs Folder")
             col.prop(props, "jobs_dir", text="")
         col = layout.column(align=True)
-        col.prop(props, "gap_factor" if props.strategy == "gaps" else "neighbours")
+        if "gaps" in props.strategy:
+            col.prop(props, "gap_factor")
+        if props.strategy != "gaps":
+            col.prop(props, "neighbours")
         col.prop(props, "max_translation")
         col.prop(props, "max_rotation_deg", text="Max Turn")
         box = layout.box()

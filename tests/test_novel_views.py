@@ -252,3 +252,16 @@ def test_frustum_counts_need_front_and_inside():
     pts = np.array([[0, 0, 2.0], [0, 0, -2.0], [10, 0, 1.0], [0.1, 0.1, 5.0]])
     counts = frustum_counts(pts, [View("a", cam, R, t), View("b", cam, R2, t2), View("c", cam, R, t)])
     np.testing.assert_array_equal(counts, [2, 1, 0, 2])
+
+
+def test_gaps_plus_neighbourhood_is_the_union_of_both_strategies(redkitchen):
+    """'gaps+neighbourhood' gives the first half (rounded up) as 'gaps' alone gives it for that
+    count and seed, the rest as 'neighbourhood' alone, named on without a collision."""
+    frames = [f for f in range(0, 120, 4) if not 44 <= f <= 64]
+    cap = kitchen_capture(redkitchen, frames=frames)
+    mix = sample_novel_views(cap, SamplingSettings(strategy="gaps+neighbourhood", count=7, seed=3))
+    gaps = sample_novel_views(cap, SamplingSettings(strategy="gaps", count=4, seed=3))
+    hood = sample_novel_views(cap, SamplingSettings(strategy="neighbourhood", count=3, seed=3))
+    assert [v.name for v in mix] == [f"novel_{i:05d}" for i in range(7)]
+    np.testing.assert_array_equal(poses(mix), poses(gaps + hood))
+    assert SamplingSettings(strategy="gaps+neighbourhood").validate() is None

@@ -8,6 +8,10 @@ Three strategies (see ../shared/notes/method.md):
 * ``"gaps"`` (captures with holes in their path): new poses along the longest jumps between
   consecutive anchors (capture order), where the path left a gap -- frames dropped, or a walk
   that sped up -- centre lerp + rotation slerp across the jump, then perturbed within the gap.
+* ``"gaps+neighbourhood"``: half the views (rounded up) in the gaps, the rest around the anchors;
+  each half is the view set its own strategy gives for that count and seed, so the mix is their
+  union (an artist who wants both; also the benchmark of docs/refine.md where the filter has
+  harmful pixels to remove beside helpful ones).
 * ``"fisher"`` (sparse captures): candidates from the neighbourhood sampler with wider bounds,
   picked greedily by FisherRF's expected information gain (:mod:`.fisher`, needs torch and a
   Gaussian model).
@@ -32,7 +36,7 @@ from ..core.config import DEFAULTS
 from ..core.errors import InputError
 from .common import progress_bar, render_camera, views_from_json, views_to_json  # noqa: F401 (re-exported)
 
-STRATEGIES = ("neighbourhood", "gaps", "fisher")
+STRATEGIES = ("neighbourhood", "gaps", "gaps+neighbourhood", "fisher")
 NOVEL_NAME_FORMAT = "novel_{:05d}"
 # gaps: a view's random offset is at most this share of its gap's length (and at most
 # max_translation), its random turn at most this share of max_rotation_deg, so that the views
@@ -406,17 +410,31 @@ def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors:
     constraints = make_constraints(capture, anchors, settings, model, render_fn)
     first = _next_free_index(keep)
     common = dict(neighbours=settings.neighbours, rotation_weight=settings.rotation_weight, source=source)
-    if settings.strategy == "gaps":
-        return sample_gap_poses(anchors, wanted, constraints, rng, gap_factor=settings.gap_factor,
+
+    def in_gaps(count, first_index, rng):
+        return sample_gap_poses(anchors, count, constraints, rng, gap_factor=settings.gap_factor,
                                 rotation_weight=settings.rotation_weight, max_translation=settings.max_translation,
                                 max_rotation_deg=settings.max_rotation_deg,
-                                max_tries=wanted * settings.max_tries_per_view, first_index=first,
+                                max_tries=count * settings.max_tries_per_view, first_index=first_index,
                                 source=source, progress=progress)
-    if settings.strategy == "neighbourhood":
-        return sample_poses(anchors, wanted, constraints, rng, max_translation=settings.max_translation,
+
+    def around(count, first_index, rng):
+        return sample_poses(anchors, count, constraints, rng, max_translation=settings.max_translation,
                             max_rotation_deg=settings.max_rotation_deg,
-                            max_tries=wanted * settings.max_tries_per_view, first_index=first,
+                            max_tries=count * settings.max_tries_per_view, first_index=first_index,
                             progress=progress, **common)
+
+    if settings.strategy == "gaps":
+        return in_gaps(wanted, first, rng)
+    if settings.strategy == "neighbourhood":
+        return around(wanted, first, rng)
+    if settings.strategy == "gaps+neighbourhood":
+        # each half draws from its own generator of the same seed: it is the set its strategy alone gives
+        gaps = in_gaps((wanted + 1) // 2, first, rng)
+        if wanted - len(gaps) <= 0:
+            return gaps
+        return gaps + around(wanted - len(gaps), _next_free_index(list(keep) + gaps),
+                             np.random.default_rng(settings.seed))
     from .fisher import select_next_best_views
 
     n_candidates = max(settings.candidates, wanted)
