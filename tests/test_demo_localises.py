@@ -4,7 +4,7 @@
 depth-supervised 3DGS, 96 warp-refined novel views, SCR in the default mode and base beside it
 (480-px working height, 6000 iterations each; their common part up to the PoI gate trained once
 with both threads, then side by side on one thread each), and the report.
-About 9 minutes on 2 idle cores (README, "The demo room"). Measured on seeds 0-2 of the preset
+About 9 minutes on 2 idle cores (docs/results.md, "The demo room"). Measured on seeds 0-2 of the preset
 (24 mapping views, 16 queries off the path): poi 2.8-4.1 cm / 1.2-1.3 deg median and 81-100 % of the
 16 queries within 10 cm / 5 deg; base 3.6-3.8 cm (benchmarks/results/demo_sparse_seeds.json). The
 bounds below leave room for the float rounding that moves a median by up to a centimetre, and stay

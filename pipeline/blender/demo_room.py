@@ -75,7 +75,7 @@ class SyntheticCaptureConfig:
 # forest and sunset HDRIs show gravel and cobblestones, and the queries facing those walls were the
 # ones SCR placed 7-13 cm off in every setting (north / south: 1-6 cm). Their lower rows are the
 # forest's canopy and the courtyard's roof trusses (pitch +50) instead: seed 0, SCR at 480 px and
-# 6000 iterations, the east queries went from 21.3 / 10.4 cm to 2.7 / 2.0 cm (README, "The demo room").
+# 6000 iterations, the east queries went from 21.3 / 10.4 cm to 2.7 / 2.0 cm (docs/results.md, "The demo room").
 _T, _F = 176, 60.0  # mosaic tile (px) and its field of view (deg)
 _SIX, _FOUR, _THREE = [k / 6 for k in range(6)], [k / 4 for k in range(4)], [k / 3 for k in range(3)]
 

@@ -69,7 +69,7 @@ SCHEMA: dict[str, Key] = {
     # SCR needs the 320x240 (its features are 8x8 cells; at 160x120 it did not localise at all); 48
     # mapping views keep the 3DGS model's held-out views covered.
     "demo.n_mapping": Key(int, 96, "demo room: number of mapping views (the photo room's gap queries: 8.7 cm with 96, "
-                          "18.8 cm with 48, base mode, README)", min=1),
+                          "18.8 cm with 48, base mode, docs/results.md)", min=1),
     "demo.n_query": Key(int, 8, "demo room: number of query views", min=0),
     "demo.width": Key(int, 320, "demo room: image width (px); SCR needs 320x240, its features are 8x8 cells", min=8),
     "demo.height": Key(int, 240, "demo room: image height (px)", min=8),

@@ -72,7 +72,7 @@ def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = 
     an equal share of ``scr.threads`` (at least one). The share is in no key and not in
     config.json (threads change results by float rounding only), so the workspace stays current
     for ``all`` with the same config. On the 2-core VM two one-thread trainings side by side take
-    less wall time than two two-thread ones in turn (README, "The demo room").
+    less wall time than two two-thread ones in turn (docs/results.md, "The demo room").
 
     With ``base`` among the modes and a poi run that holds its novel pixels until the gate (the
     demo), the two are the same computation up to the gate: the poi run trains that part alone

@@ -7,7 +7,7 @@
 # geometry only: 500 iterations, a 10k cap and the room's exact depth as its depth loss cost 44 s
 # idle (435 s loaded, where 1500 / 20k without depth took 1789 s), for poi 6.43 cm / 2.22 deg, 75 % within
 # 10 cm / 5 deg, against 5.13 cm / 2.43 deg, 62.5 % (seed 0, 8 queries; base 6.52 cm either way).
-# Measured on seed 0 (README, "The demo room"): the room's exact depth as SCR's 3D term
+# Measured on seed 0 (docs/results.md, "The demo room"): the room's exact depth as SCR's 3D term
 # (scr.depth_weight; without it the heads' points lay 0.2-3.6 m too far along their rays), 96 novel
 # views refined by the warp (the photos' pixels where the exact reference depth agrees) and PoI
 # judging them before they train (hold_novel_until_gate): poi 5.13 cm against base 6.52 cm; with 24
@@ -15,12 +15,12 @@
 # Since 2026-12-16: SCR at a 480-px working height (the 240-px images upsampled: 4x the feature
 # cells) with 6000 iterations, and the east/west walls' gravel and cobblestones replaced
 # (demo_room.PHOTO_CROPS): seed 0 poi 3.04 cm / 1.43 deg, 87.5 % within 10 cm / 5 deg, base
-# 3.24 cm (fresh clone); either change alone left the median at 5.4-7.2 cm (README).
+# 3.24 cm (fresh clone); either change alone left the median at 5.4-7.2 cm (docs/results.md).
 # Since 2026-12-17: a sparse capture, the setting where novel views matter: 24 mapping views
 # instead of 96 and 16 queries instead of 8 (a median of 8 moved by a centimetre with float
 # rounding alone), 12 cm off the mapping path (demo.query_offset). With 96 or 48 mapping views
 # base localised the off-path queries as well as poi (2.37 / 2.62 cm against 2.30 / 2.65, seed 0);
-# with 24, seed 0: poi 3.15 cm against base 3.83 cm (README, "The demo room").
+# with 24, seed 0: poi 3.15 cm against base 3.83 cm (docs/results.md, "The demo room").
 # Since 2026-12-18: scr.w_min = 1. Held until the gate (~56 % of the run), the kept novel pixels
 # entered with the default decay half spent (0.44 -> 0.01). At full weight, five float32 seeds on
 # the EPYC: poi 3.01 +- 0.30 cm against 3.22 +- 0.60 with the decay, base 3.33 +- 0.43 cm;
