@@ -72,3 +72,28 @@ def test_a_later_layer_replaces_a_free_form_table_whole(tmp_path):
     assert layered(other, ["render.refiner_options.blend=angle"])["render"]["refiner_options"] == {"k": 8, "blend": "angle"}
     # sections still merge key by key
     assert layered(other)["render"]["refiner"] == "warp"
+
+
+def test_a_setting_the_config_file_leaves_out_goes_on_from_the_workspace_and_is_named(tmp_path, capsys):
+    # A workspace made with scr.warped_only = true, then `ablation -c file.toml` whose file does not
+    # mention it: the run keeps the workspace's value (the documented layering), and the command says
+    # so on stderr, naming the saved file, the key and both values (it bit a benchmark session).
+    from argparse import Namespace
+
+    from pipeline.runner.cli import config_from_args
+
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    saved = build_config(overrides=["scr.warped_only=true", "scr.iterations=500", "novel.count=7"])
+    (ws / "config.json").write_text(json.dumps(saved))
+    f = tmp_path / "bench.toml"
+    f.write_text("[scr]\niterations = 6000\n")
+    cfg = config_from_args(Namespace(workspace=str(ws), config=str(f), overrides=["novel.count=9"]),
+                           use_workspace=True)
+    assert cfg["scr"]["warped_only"] is True and cfg["scr"]["iterations"] == 6000 and cfg["novel"]["count"] == 9
+    notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+    assert notes == [f"note: {ws / 'config.json'} keeps scr.warped_only = true (not set by {f}, whose run would "
+                     "have false; --set scr.warped_only=... changes it)"]
+    # without a config file a single-stage command goes on with the workspace's settings, silently
+    config_from_args(Namespace(workspace=str(ws), config=None, overrides=[]), use_workspace=True)
+    assert "note:" not in capsys.readouterr().err

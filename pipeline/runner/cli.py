@@ -108,8 +108,31 @@ def config_from_args(args, extra: dict | None = None, use_workspace: bool = Fals
         saved = Path(args.workspace) / "config.json"
         if saved.is_file():
             base = load_config_file(saved)
-    return build_config(getattr(args, "config", None), getattr(args, "overrides", []), deep_merge(extra or {}, small),
-                        base=base)
+    config_file, overrides = getattr(args, "config", None), getattr(args, "overrides", [])
+    cfg = build_config(config_file, overrides, deep_merge(extra or {}, small), base=base)
+    if base is not None and config_file:
+        for key, value, given in carried_settings(cfg, build_config(config_file, overrides, deep_merge(extra or {}, small))):
+            print(f"note: {saved} keeps {key} = {json.dumps(value)} (not set by {config_file}, whose run would have "
+                  f"{json.dumps(given)}; --set {key}=... changes it)", file=sys.stderr)
+    return cfg
+
+
+def carried_settings(cfg: dict, without_workspace: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """``(key, value, value_without)`` for each setting where the workspace's saved config made ``cfg``
+    differ from what the config file and options alone give: a setting a config file does not
+    mention goes on from the workspace, which a user reading the file would not expect."""
+    from ..core.config import SCHEMA
+
+    out = []
+    for name, value in cfg.items():
+        key = f"{prefix}{name}"
+        # an optional key is not written into configs: absent, the code reads its default
+        other = without_workspace.get(name, SCHEMA[key].default if key in SCHEMA else None)
+        if isinstance(value, dict) and isinstance(other, dict) and prefix == "":
+            out += carried_settings(value, other, key + ".")
+        elif value != other:
+            out.append((key, value, other))
+    return out
 
 
 def print_outputs(ws_root: Path) -> None:
