@@ -100,7 +100,7 @@ def _step():
             RESULT["compositor"] = sorted(bpy.ops.poi.open_exr_in_compositor())
             RESULT["inspect"] = sorted(bpy.ops.poi.inspect_exr())
         RESULT["summary"] = scene.poi_exr.summary
-        scene.poi_novel_views.strategy = "gaps"  # the screenshot shows the Gaps strategy's own field
+        scene.poi_novel_views.strategy = "gaps+neighbourhood"  # the screenshot shows both strategies' fields
         RESULT["gap_factor"] = round(scene.poi_novel_views.gap_factor, 6)
         RESULT["openexr_loaded"] = sys.modules.get("OpenEXR") is not None
         for a in window.screen.areas:
@@ -258,7 +258,7 @@ def test_real_window_import_sample_open_workspace_screenshot(tmp_path, maupertui
     assert r["gaussians"] and r["results"]["median_translation_cm"] == 3.25, r
     assert r["compositor"] == ["FINISHED"] and r["inspect"] == ["FINISHED"] and "POI" in r["summary"], r
     assert not r["openexr_loaded"], r
-    assert r["gap_factor"] == 3.0, r  # the Gaps strategy in Blender 3.4's enum, its default from the schema
+    assert r["gap_factor"] == 3.0, r  # the gaps+neighbourhood strategy in Blender 3.4's enum, its default from the schema
     assert "Traceback" not in console, console[-4000:]
     assert shot.is_file() and shot.stat().st_size > 10000
 
