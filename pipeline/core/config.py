@@ -99,7 +99,8 @@ SCHEMA: dict[str, Key] = {
     # ------------------------------------------------------------------ novel: novel-view sampling
     "novel.strategy": Key(str, "neighbourhood", "neighbourhood: perturbed interpolations between nearby anchors; "
                           "gaps: along the longest jumps of the anchors' path (capture order), where it left a "
-                          "gap; gaps+neighbourhood: half of each; fisher: the candidates that add the most information (docs/novel_views.md)",
+                          "gap; gaps+neighbourhood: half of each; fisher: the candidates that add the most "
+                          "information (docs/novel_views.md)",
                           choices=("neighbourhood", "gaps", "gaps+neighbourhood", "fisher")),
     "novel.anchors": Key(str, "mapping", "poses to sample around: mapping; query (the paper's dense protocol, which "
                          "starts from the evaluation poses: for benchmarks only); or a views.json / COLMAP model "

@@ -109,9 +109,10 @@ def config_from_args(args, extra: dict | None = None, use_workspace: bool = Fals
         if saved.is_file():
             base = load_config_file(saved)
     config_file, overrides = getattr(args, "config", None), getattr(args, "overrides", [])
-    cfg = build_config(config_file, overrides, deep_merge(extra or {}, small), base=base)
+    options = deep_merge(extra or {}, small)
+    cfg = build_config(config_file, overrides, options, base=base)
     if base is not None and config_file:
-        for key, value, given in carried_settings(cfg, build_config(config_file, overrides, deep_merge(extra or {}, small))):
+        for key, value, given in carried_settings(cfg, build_config(config_file, overrides, options)):
             print(f"note: {saved} keeps {key} = {json.dumps(value)} (not set by {config_file}, whose run would have "
                   f"{json.dumps(given)}; --set {key}=... changes it)", file=sys.stderr)
     return cfg

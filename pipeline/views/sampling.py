@@ -1,6 +1,6 @@
 """Novel camera poses for augmentation: sampling strategies and the constraints they obey (bpy-free).
 
-Three strategies (see ../shared/notes/method.md):
+Four strategies (see ../shared/notes/method.md):
 
 * ``"neighbourhood"`` (dense captures): new poses between nearest neighbours of a pose set
   (the mapping poses by default, or any user-given set such as a planned route) in pose space --
