@@ -281,6 +281,16 @@ def test_operator_bad_input_reports_and_creates_nothing(ui_scene):
     assert snapshot(bpy) == before
 
 
+def test_the_panel_offers_every_strategy_the_pipeline_has(ui_scene):
+    """The Strategy menu lists the sampler's strategies, in its order (gaps+neighbourhood included)."""
+    from pipeline.views.sampling import STRATEGIES
+
+    props = ui_scene.poi_novel_views
+    assert tuple(i.identifier for i in props.bl_rna.properties["strategy"].enum_items) == STRATEGIES
+    props.strategy = "gaps+neighbourhood"
+    assert props.sampling_settings().strategy == "gaps+neighbourhood"
+
+
 @pytest.mark.blender_binary
 def test_panel_operators_under_blender_3_4(tmp_path):
     """Debian's Blender 3.4 (legacy add-on): the UI registers and samples with the venv's numpy."""
@@ -336,12 +346,3 @@ def test_stepping_shows_the_gaussian_render_through_the_novel_camera(scene, tmp_
     assert rgba.shape == (480, 640, 4)
     assert rgba[..., 3].mean() > 0.05  # the model covers part of the view
 
-
-def test_the_panel_offers_every_strategy_the_pipeline_has(ui_scene):
-    """The Strategy menu lists the sampler's strategies, in its order (gaps+neighbourhood included)."""
-    from pipeline.views.sampling import STRATEGIES
-
-    props = ui_scene.poi_novel_views
-    assert tuple(i.identifier for i in props.bl_rna.properties["strategy"].enum_items) == STRATEGIES
-    props.strategy = "gaps+neighbourhood"
-    assert props.sampling_settings().strategy == "gaps+neighbourhood"
