@@ -18,7 +18,7 @@ import pytest
 from pipeline.core.config import build_config
 from pipeline.core.errors import StageError
 from pipeline.runner.workspace import Workspace
-from pipeline.stages import run_stage
+from pipeline.stages import run_stage, stale_reason
 from pipeline.stages.base import Stage, StageContext, file_signature, why_not_current
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,6 +152,32 @@ def test_a_stage_refuses_to_run_while_a_stage_it_reads_is_not_current(tmp_path):
     with pytest.raises(StageError, match="its last run was interrupted"):
         run_stage(ctx, b, registry=reg)
     assert calls == ["a"]
+
+
+def test_a_stage_below_a_stale_one_is_not_current_before_that_one_runs_again(tmp_path):
+    # as after re-sampling and rendering: render has new results, train has not run again, so
+    # evaluate and report (which read train) are not current either, and refuse naming train
+    calls = []
+    a = _stage("a", calls)
+    b = _stage("b", calls, depends=("a",), sections=())
+    c = _stage("c", calls, depends=("b",), sections=())
+    reg = {"a": a, "b": b, "c": c}
+    ctx = _ctx(tmp_path)
+    for s in (a, b, c):
+        run_stage(ctx, s, registry=reg)
+    assert [stale_reason(ctx, s, reg) for s in (a, b, c)] == [None, None, None]
+    ctx2 = _ctx(tmp_path, build_config(overrides=["novel.count=7"]))
+    run_stage(ctx2, a, registry=reg)
+    assert why_not_current(ctx2, c) is None  # its own record is unchanged ...
+    assert stale_reason(ctx2, b, reg) == "the 'a' stage it reads from has new results"
+    assert stale_reason(ctx2, c, reg) == ("the 'b' stage it depends on is not current "
+                                          "(the 'a' stage it reads from has new results)")  # ... but b is stale
+    with pytest.raises(StageError, match="needs the 'b' stage, which is not current: the 'a' stage it reads "
+                                         "from has new results; run 'b' first"):
+        run_stage(ctx2, c, registry=reg)
+    assert calls == ["a", "b", "c", "a"]
+    run_stage(ctx2, b, registry=reg)
+    assert not run_stage(ctx2, c, registry=reg).skipped and stale_reason(ctx2, c, reg) is None
 
 
 def test_file_signature_hashes_small_files_and_stats_large_ones(tmp_path):
@@ -333,6 +359,21 @@ def test_evaluate_is_refused_after_a_killed_training_and_works_after_the_resume(
     proc = _cli("evaluate", "-w", str(ws))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert json.loads((ws / "eval" / "summary.json").read_text())["frames"] == 2
+    # re-sampled and rendered: train has not run again, so neither evaluate nor report is current
+    proc = _cli("report", "-w", str(ws))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for stage in ("sample", "render"):
+        proc = _cli(stage, "-w", str(ws), "--set", "novel.seed=9")
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = _cli("status", "-w", str(ws))
+    rows = {line.split()[0]: line for line in proc.stdout.splitlines() if line.split()}
+    assert "to run: " in rows["train"], proc.stdout
+    for stage in ("evaluate", "report"):
+        assert "the 'train' stage it depends on is not current" in rows[stage], proc.stdout
+    proc = _cli("report", "-w", str(ws))
+    assert proc.returncode == 2 and "up to date" not in proc.stdout
+    assert "needs the 'train' stage, which is not current: " in proc.stderr, proc.stderr
+    assert "run 'train' first" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_training_in_mode_base_does_not_need_the_rendered_views():

@@ -37,14 +37,43 @@ def get_stage(name: str) -> Stage:
     raise StageError(f"unknown stage {name!r}; stages: {', '.join(STAGE_NAMES)}")
 
 
-def require_current(ctx: StageContext, stage: Stage, registry: dict | None = None) -> None:
-    """Refuse to run ``stage`` while a stage it depends on is not current (``registry``: name ->
-    Stage, default the pipeline's stages)."""
+def first_stale(ctx: StageContext, stage: Stage, registry: dict | None = None,
+                memo: dict | None = None) -> tuple[str, str] | None:
+    """``(name, reason)`` of the first stage not current on the way to ``stage``, the stages it reads
+    from (all the way up) before itself; None when all are current. Evaluate is stale once train is,
+    even before train runs again (``registry``: name -> Stage, default the pipeline's stages;
+    ``memo``: each stage's own reason, shared by the calls of one question)."""
+    memo = {} if memo is None else memo
     for d in stage.dependencies(ctx.config):
-        reason = why_not_current(ctx, registry[d] if registry is not None else get_stage(d))
-        if reason is not None:
-            raise StageError(f"[{stage.name}] needs the '{d}' stage, which is not current: {reason}; "
-                             f"run '{d}' first (or 'all')")
+        up = first_stale(ctx, registry[d] if registry is not None else get_stage(d), registry, memo)
+        if up is not None:
+            return up
+    if stage.name not in memo:
+        memo[stage.name] = why_not_current(ctx, stage)
+    return (stage.name, memo[stage.name]) if memo[stage.name] is not None else None
+
+
+def stale_reason(ctx: StageContext, stage: Stage, registry: dict | None = None,
+                 memo: dict | None = None) -> str | None:
+    """Why ``stage`` is not current: its own reason, or the first stage it reads from that is not."""
+    memo = {} if memo is None else memo
+    up = first_stale(ctx, stage, registry, memo)
+    if up is None or up[0] == stage.name:
+        return None if up is None else up[1]
+    own = memo[stage.name] if stage.name in memo else why_not_current(ctx, stage)
+    return own if own is not None else f"the '{up[0]}' stage it depends on is not current ({up[1]})"
+
+
+def require_current(ctx: StageContext, stage: Stage, registry: dict | None = None) -> None:
+    """Refuse to run ``stage`` while a stage it depends on (all the way up) is not current, naming
+    the first of them: the one to run."""
+    memo: dict = {}
+    for d in stage.dependencies(ctx.config):
+        up = first_stale(ctx, registry[d] if registry is not None else get_stage(d), registry, memo)
+        if up is not None:
+            name, reason = up
+            raise StageError(f"[{stage.name}] needs the '{name}' stage, which is not current: {reason}; "
+                             f"run '{name}' first (or 'all')")
 
 
 def run_stage(ctx: StageContext, stage: Stage, *, force: bool = False, registry: dict | None = None) -> StageOutcome:
@@ -94,7 +123,8 @@ def run_stage_job(params: dict, reporter) -> dict:
 def stage_status(workspace, cfg: dict) -> list[tuple[str, str | None]]:
     """``(stage, reason it is not current or None)`` for every stage, in order."""
     ctx = StageContext(Workspace(workspace), cfg)
-    return [(s.name, why_not_current(ctx, s)) for s in STAGES]
+    memo: dict = {}
+    return [(s.name, stale_reason(ctx, s, memo=memo)) for s in STAGES]
 
 
 def run_pipeline(workspace, cfg: dict, stages=None, *, force: bool = False, log=None,
