@@ -48,7 +48,7 @@ class POI_OT_import_gaussians(bpy.types.Operator, ImportHelper):
             o.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        self.report({"INFO"}, f"Imported {len(obj.data.vertices)} Gaussians (SH degree "
+        self.report({"INFO"}, f"Imported {blender_gaussians.num_gaussians(obj)} Gaussians (SH degree "
                               f"{obj[blender_gaussians.GAUSSIAN_TAG]}) as {obj.name!r}")
         return {"FINISHED"}
 
@@ -154,7 +154,7 @@ class POI_PT_gaussians(SidebarPanel, bpy.types.Panel):
         layout.operator(POI_OT_import_gaussians.bl_idname, icon="IMPORT")
         obj = _gaussian_object(context)
         if obj is not None:
-            layout.label(text=f"{len(obj.data.vertices)} Gaussians", icon="POINTCLOUD_DATA")
+            layout.label(text=f"{blender_gaussians.num_gaussians(obj)} Gaussians", icon="POINTCLOUD_DATA")
             if blender_gaussians.display_input_keys(obj):  # the display modifier's inputs, live in the viewport
                 layout.prop(obj, "poi_gaussian_splats")
                 layout.prop(obj, "poi_gaussian_size")

@@ -39,7 +39,7 @@ PLATFORM_TAGS = {
     "macos-arm64": ("macosx_15_0_arm64", "macosx_14_0_arm64", "macosx_11_0_arm64"),
 }
 # Top-level entries never copied into the staging tree (the manifest's excludes apply as well).
-_STAGE_SKIP = {".git", ".venv", ".venv-bpy52", ".ci", ".pytest_cache", "tests", "benchmarks", "build", "dist",
+_STAGE_SKIP = {".git", ".venv", ".venv-bpy52", ".venv-bpy53", ".ci", ".pytest_cache", "tests", "benchmarks", "build", "dist",
                "wheels", "workspace", "poi_demo", "bench_workspaces", "__pycache__"}
 
 

@@ -9,6 +9,8 @@
 #     and what bpy itself requires, where the extension tests install the built zip
 #     (tests/test_extension_clean_env.py). Python 3.13 is found as $POI_PYTHON313, python3.13 on PATH,
 #     `pyenv prefix 3.13` or ~/.pyenv/versions/3.13*; POI_SKIP_BPY52=1 skips it (those tests then fail).
+#   - .venv-bpy53 (optional, ~1.1 GB): the same with the bpy 5.3 module, whose native Gaussian splats
+#     tests/test_gaussian_native_bpy53.py checks (it skips without it); POI_SKIP_BPY53=1 skips it.
 # Usage: bash scripts/setup_env.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -71,6 +73,26 @@ if [ "${POI_SKIP_BPY52:-0}" != 1 ]; then
     else
       echo "[setup] no Python 3.13 found (\$POI_PYTHON313, python3.13, pyenv prefix 3.13, ~/.pyenv/versions/3.13*):" \
            "the Blender 5.2 tests will fail; install one (e.g. pyenv install 3.13) and rerun"
+    fi
+  fi
+fi
+# Optional: Blender 5.3 (native Gaussian splats) as a clean module environment, made like .venv-bpy52.
+BPY53_VERSION=5.3.1
+if [ "${POI_SKIP_BPY53:-0}" != 1 ]; then
+  stamp53=.venv-bpy53/.bpy.version
+  if [ "$(cat "$stamp53" 2>/dev/null)" != "$BPY53_VERSION" ]; then
+    if PY313=$(find_python313); then
+      echo "[setup] creating .venv-bpy53 (only bpy==$BPY53_VERSION, Blender 5.3, ~1.1 GB) with $PY313"
+      rm -rf .venv-bpy53
+      "$PY313" -m venv .venv-bpy53
+      if .venv-bpy53/bin/python -m pip install --quiet --disable-pip-version-check "bpy==$BPY53_VERSION" \
+           2> >(grep -v "^WARNING: Location" >&2) && .venv-bpy53/bin/python -c "import bpy"; then
+        echo "$BPY53_VERSION" > "$stamp53"
+      else
+        echo "[setup] bpy==$BPY53_VERSION did not install into .venv-bpy53 (see above): the Blender 5.3 test will skip"
+      fi
+    else
+      echo "[setup] no Python 3.13 found: .venv-bpy53 not made (optional; the Blender 5.3 test will skip)"
     fi
   fi
 fi

@@ -27,7 +27,7 @@ def test_zip_holds_the_extension_and_not_the_environment(extension_zip):
     names = zipfile.ZipFile(extension_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
     assert "pipeline/io/colmap.py" in names and "addon/ops_colmap.py" in names
-    for unwanted in (".venv/", ".venv-bpy52/", "tests/", "benchmarks/", ".git/", "__pycache__"):
+    for unwanted in (".venv/", ".venv-bpy52/", ".venv-bpy53/", "tests/", "benchmarks/", ".git/", "__pycache__"):
         assert not any(unwanted in n for n in names), unwanted
 
 

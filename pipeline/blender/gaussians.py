@@ -10,6 +10,9 @@
   falls off like the Gaussian) or, for large models, as points; :func:`set_display` switches
   and sizes them (the modifier inputs "Splats" and "Size"). :func:`arrays_from_object` reads the
   Gaussians back (edits such as deleted points are respected).
+* Where Blender has native Gaussian splats (5.3+, ``PointCloud.type``), :func:`import_gaussians`
+  makes a ``'GAUSSIAN_SPLAT'`` point cloud instead, with a display modifier of the same inputs
+  (:mod:`pipeline.blender.gaussians_native`); everything below works on either kind.
 * :func:`preview_through_camera` renders the object's Gaussians at a camera with the project's
   renderer in a subprocess of the job Python (preferences, ``$POI_PYTHON``, or this Python when
   torch imports; the pose goes in a JSON file), loads the float32 ``.npy`` it writes with numpy
@@ -37,18 +40,16 @@ import numpy as np
 
 from ..core.atomic import write_text_atomic
 from ..core.camera import BlenderCameraParams, PinholeCamera, pinhole_from_blender_params, pose_from_blender_matrix
-from ..core.color import srgb_to_linear
 from ..core.errors import InputError, StageError
-from ..gaussians.model import GaussianArrays, read_ply_arrays, sh_coeffs_for_degree, sh_dc_to_rgb, write_ply_arrays
+from ..gaussians.model import GaussianArrays, read_ply_arrays, sh_coeffs_for_degree, write_ply_arrays
+from .splat_display import (ALPHA_ATTRIBUTE, COLOR_ATTRIBUTE, DISPLAY_MODIFIER, ROTATION_ATTRIBUTE,  # noqa: F401
+                            SCALE_ATTRIBUTE, SPLAT_SIGMAS, display_attributes, quats_to_euler_xyz)
+from .splat_display import new_socket as _new_socket, splat_material as _splat_material
 
 GAUSSIAN_TAG = "poi_gaussians"  # custom property marking a Gaussian object (value: SH degree)
-COLOR_ATTRIBUTE = "Col"
 PREVIEW_IMAGE_NAME = "PoI Gaussian preview"
 PREVIEW_ERROR_PROP = "poi_gaussian_preview_error"  # scene custom property: the last preview's error ("" if none)
-DISPLAY_MODIFIER = "PoI Gaussian display"
 SPLAT_LIMIT = 200_000  # models with more Gaussians start in point display (splats are heavy in the viewport)
-SPLAT_SIGMAS = 2.0  # the splat mesh reaches this many standard deviations; alpha falls off to exp(-2) there
-ALPHA_ATTRIBUTE, SCALE_ATTRIBUTE, ROTATION_ATTRIBUTE = "poi_alpha", "poi_scale", "poi_rotation"
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # folder that holds the ``pipeline`` package
 
 
@@ -69,43 +70,26 @@ def _columns(g: GaussianArrays) -> dict:
     return cols
 
 
-def quats_to_euler_xyz(quats: np.ndarray) -> np.ndarray:
-    """(N,4) quaternions ``w x y z`` (any norm) -> (N,3) Blender XYZ Euler angles (R = Rz Ry Rx)."""
-    q = np.asarray(quats, np.float64)
-    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-30)
-    w, x, y, z = q.T
-    r00, r10 = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
-    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    r01, r11 = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)
-    cy = np.hypot(r00, r10)
-    regular = cy > 1e-6
-    ex = np.where(regular, np.arctan2(r21, r22), np.arctan2(-2 * (y * z - w * x), r11))
-    ez = np.where(regular, np.arctan2(r10, r00), 0.0)
-    return np.stack([ex, np.arctan2(-r20, cy), ez], 1).astype(np.float32)
-
-
-def display_attributes(g: GaussianArrays) -> dict:
-    """The splat display's point attributes: name -> (Blender type, values)."""
-    opacity = 1.0 / (1.0 + np.exp(-np.asarray(g.opacity_logits, np.float64)))
-    rgba = np.empty((g.num_gaussians, 4), np.float32)
-    rgba[:, :3] = srgb_to_linear(np.clip(sh_dc_to_rgb(g.sh[:, 0]), 0.0, 1.0))  # the renderer's colours are sRGB
-    rgba[:, 3] = opacity
-    return {
-        COLOR_ATTRIBUTE: ("FLOAT_COLOR", rgba),
-        ALPHA_ATTRIBUTE: ("FLOAT", opacity.astype(np.float32)),
-        SCALE_ATTRIBUTE: ("FLOAT_VECTOR", np.exp(np.asarray(g.log_scales, np.float64)).astype(np.float32)),
-        ROTATION_ATTRIBUTE: ("FLOAT_VECTOR", quats_to_euler_xyz(g.quats)),
-    }
-
-
 def import_gaussians(path, name: str | None = None, collection=None, *, splats: bool | None = None):
     """Read a Gaussian ``.ply`` (InputError on bad files) and link it as a new object; returns it.
-    ``splats``: splat display (default below :data:`SPLAT_LIMIT` Gaussians) or point display."""
+    ``splats``: splat display (default below :data:`SPLAT_LIMIT` Gaussians; always with native
+    splats) or point display."""
     import bpy
+
+    from . import gaussians_native as native
 
     path = Path(path)
     g = read_ply_arrays(path)  # fails before anything is created
     name = name or path.stem
+    radius = float(np.median(np.exp(g.log_scales.mean(axis=1)))) if g.num_gaussians else 0.01
+    if native.has_native_splats():  # Blender 5.3+: its own splat point cloud, light at any size
+        obj = bpy.data.objects.new(name, native.new_native_cloud(g, name))
+        obj[GAUSSIAN_TAG] = int(g.sh_degree)
+        obj["poi_source_ply"] = str(path)
+        (collection or bpy.context.scene.collection).objects.link(obj)
+        native.add_native_display(obj, point_radius=radius)
+        set_display(obj, splats=True if splats is None else bool(splats))
+        return obj
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(g.num_gaussians)
     mesh.vertices.foreach_set("co", np.ascontiguousarray(g.means, np.float32).ravel())
@@ -127,87 +111,12 @@ def import_gaussians(path, name: str | None = None, collection=None, *, splats: 
     obj[GAUSSIAN_TAG] = int(g.sh_degree)
     obj["poi_source_ply"] = str(path)
     (collection or bpy.context.scene.collection).objects.link(obj)
-    radius = float(np.median(np.exp(g.log_scales.mean(axis=1)))) if g.num_gaussians else 0.01
     _add_splat_display(obj, point_radius=radius)
     set_display(obj, splats=g.num_gaussians <= SPLAT_LIMIT if splats is None else bool(splats))
     return obj
 
 
 # ---------------------------------------------------------------- the splat / point display
-
-def _new_socket(ng, name, in_out, socket_type, default=None, lo=None, hi=None, description=""):
-    if hasattr(ng, "interface"):  # Blender 4.0+
-        sock = ng.interface.new_socket(name=name, in_out=in_out, socket_type=socket_type, description=description)
-    else:  # Blender 3.x
-        sock = (ng.inputs if in_out == "INPUT" else ng.outputs).new(socket_type, name)
-        if description and hasattr(sock, "description"):
-            sock.description = description
-    if default is not None:
-        sock.default_value = default
-    if lo is not None:
-        sock.min_value, sock.max_value = lo, hi
-    return sock
-
-
-def _splat_material(name: str, instanced: bool):
-    """Emission of ``Col`` over transparency; alpha = opacity x a Gaussian falloff towards the
-    splat mesh's rim (from the shading normal: 1 - (N.V)^2 is the squared radius on a sphere)."""
-    import bpy
-
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    nt = mat.node_tree
-    for n in list(nt.nodes):
-        nt.nodes.remove(n)
-    kind = "INSTANCER" if instanced else "GEOMETRY"
-    col = nt.nodes.new("ShaderNodeAttribute")
-    col.attribute_name, col.attribute_type = COLOR_ATTRIBUTE, kind
-    alpha = nt.nodes.new("ShaderNodeAttribute")
-    alpha.attribute_name, alpha.attribute_type = ALPHA_ATTRIBUTE, kind
-    fac = alpha.outputs["Fac"]
-    if instanced:
-        weight = nt.nodes.new("ShaderNodeLayerWeight")  # Facing = 1 - |N.V|
-        weight.inputs["Blend"].default_value = 0.5
-
-        def math(op, x, y=None):
-            m = nt.nodes.new("ShaderNodeMath")
-            m.operation = op
-            for i, v in enumerate((x, y)):
-                if v is None:
-                    continue
-                if isinstance(v, (int, float)):
-                    m.inputs[i].default_value = v
-                else:
-                    nt.links.new(v, m.inputs[i])
-            return m.outputs[0]
-
-        d = math("SUBTRACT", 1.0, weight.outputs["Facing"])
-        r2 = math("SUBTRACT", 1.0, math("MULTIPLY", d, d))
-        falloff = math("EXPONENT", math("MULTIPLY", r2, -0.5 * SPLAT_SIGMAS ** 2))
-        fac = math("MULTIPLY", falloff, fac)
-    emit = nt.nodes.new("ShaderNodeEmission")
-    nt.links.new(col.outputs["Color"], emit.inputs["Color"])
-    clear = nt.nodes.new("ShaderNodeBsdfTransparent")
-    mix = nt.nodes.new("ShaderNodeMixShader")
-    nt.links.new(fac, mix.inputs["Fac"])
-    nt.links.new(clear.outputs[0], mix.inputs[1])
-    nt.links.new(emit.outputs[0], mix.inputs[2])
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(mix.outputs[0], out.inputs["Surface"])
-    # order-independent transparency: EEVEE Legacy's alpha hashed, EEVEE Next's dithered
-    if hasattr(mat, "surface_render_method"):
-        mat.surface_render_method = "DITHERED"
-    if hasattr(mat, "blend_method"):
-        try:
-            mat.blend_method = "HASHED"
-        except TypeError:
-            pass
-    if hasattr(mat, "shadow_method"):
-        mat.shadow_method = "NONE"
-    mat.use_backface_culling = True  # one layer per splat: the front half of the ellipsoid
-    mat.diffuse_color = (0.8, 0.8, 0.8, 1.0)
-    return mat
-
 
 def _add_splat_display(obj, point_radius: float) -> None:
     """Geometry Nodes: splats (ico sphere instances scaled by ``poi_scale`` x Size x 2 sigma,
@@ -342,13 +251,27 @@ def display_state(obj) -> tuple[bool, float]:
 
 
 def is_gaussian_object(obj) -> bool:
-    return obj is not None and obj.type == "MESH" and GAUSSIAN_TAG in obj.keys()
+    """A mesh of the instanced-splat path or a native splat point cloud (5.3+) made by
+    :func:`import_gaussians`."""
+    return obj is not None and obj.type in ("MESH", "POINTCLOUD") and GAUSSIAN_TAG in obj.keys()
+
+
+def num_gaussians(obj) -> int:
+    """How many Gaussians a Gaussian object holds (mesh vertices or point-cloud points)."""
+    return len(obj.data.points) if obj.type == "POINTCLOUD" else len(obj.data.vertices)
 
 
 def arrays_from_object(obj) -> GaussianArrays:
     """The Gaussians stored on an object made by :func:`import_gaussians`."""
     if not is_gaussian_object(obj):
         raise InputError(getattr(obj, "name", None), "not a PoI Gaussian object (import a Gaussian .ply first)")
+    if obj.type == "POINTCLOUD":
+        from . import gaussians_native as native
+
+        missing = native.missing_attributes(obj.data, int(obj[GAUSSIAN_TAG]))
+        if missing:
+            raise InputError(obj.name, f"missing Gaussian attributes: {', '.join(missing[:6])}")
+        return native.arrays_from_native(obj.data, int(obj[GAUSSIAN_TAG]))
     mesh = obj.data
     N = len(mesh.vertices)
     degree = int(obj[GAUSSIAN_TAG])
