@@ -8,7 +8,7 @@ import functools
 import re
 
 from ..pipeline.blender import jobs as blender_jobs
-from ..pipeline.core.config import SCHEMA
+from ..pipeline.core.config import setting_spec
 from ..pipeline.core.errors import InputError, PoIError
 
 # The 3D viewport sidebar's default width (Blender's UI_SIDEBAR_PANEL_WIDTH) and what a panel's
@@ -72,14 +72,47 @@ JobSlotProperties.__annotations__ = _with_descriptions(blender_jobs.slot_propert
 
 
 def schema_description(key: str, prefix: str = "", *, short: bool = False) -> str:
-    """The config schema's meaning of ``key`` as a tooltip (one description per setting), less its
-    references to docs/; ``short``: only its first clause, without asides in brackets (nor notes
-    such as "Formerly ...")."""
-    meaning = re.sub(r"\s*\(docs/[^)]*\)", "", SCHEMA[key].meaning).strip()
+    """The config schema's meaning of ``key`` (a config key, or ``refiner_options.<backend>.<option>``)
+    as a tooltip (one description per setting), less its references to docs/; ``short``: only its
+    first clause, without asides in brackets (nor notes such as "Formerly ...")."""
+    meaning = re.sub(r"\s*\(docs/[^)]*\)", "", setting_spec(key).meaning).strip()
     if short:  # the first clause of the first sentence
         meaning = re.sub(r"\s*\([^)]*\)", "", meaning.split(";")[0]).split(". ")[0].strip().rstrip(".")
     text = prefix + meaning
     return text[:1].upper() + text[1:]
+
+
+# Every property made by schema_property: (the bpy.props definition, its key, its scale, whether
+# its description is its own); tests/test_settings_one_source.py compares each with its key.
+SCHEMA_PROPERTIES: list = []
+
+
+def schema_property(prop, key: str, *, scale: float = 1.0, above: float | None = None, prefix: str = "",
+                    suffix: str = "", short: bool = False, **keywords):
+    """The ``bpy.props`` property ``prop`` (IntProperty, FloatProperty, EnumProperty, StringProperty,
+    BoolProperty) of the setting ``key``: its default, hard range and tooltip (``prefix`` +
+    the meaning + ``suffix``; a ``description`` keyword replaces it) are the schema's. ``scale``:
+    the property's unit per schema unit (radians per degree for an angle). A float key's exclusive
+    lower bound (``gt``) becomes ``min = gt + above``, an int key's ``gt + 1``."""
+    spec = setting_spec(key)
+    own_description = "description" in keywords
+    keywords.setdefault("description", schema_description(key, prefix, short=short) + suffix)
+    default = spec.default
+    if spec.type in (int, float):
+        keywords["default"] = spec.type(default * scale) if scale != 1.0 else default
+        if spec.min is not None:
+            keywords["min"] = spec.type(spec.min * scale)
+        if spec.gt is not None:
+            if spec.type is float and above is None:
+                raise ValueError(f"{key}: a float property of an exclusive bound needs above=")
+            keywords["min"] = spec.type((spec.gt + (1 if spec.type is int else above)) * scale)
+        if spec.max is not None:
+            keywords["max"] = spec.type(spec.max * scale)
+    elif default is not None:
+        keywords["default"] = default
+    made = prop(**keywords)
+    SCHEMA_PROPERTIES.append((made, key, scale, own_description))
+    return made
 
 
 def ui_scale(context=None) -> float:

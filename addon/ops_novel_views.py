@@ -14,8 +14,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from ..pipeline.core.config import DEFAULTS
-from .common import JobSlotProperties, SidebarPanel, output_folder, report_poi_errors, schema_description, wrapped_label
+from .common import JobSlotProperties, SidebarPanel, output_folder, report_poi_errors, schema_property, wrapped_label
 from .preferences import job_python_preference
 
 FISHER_JOB_KIND = "fisher_views"  # pipeline.blender.novel_views.FISHER_JOB_KIND
@@ -47,34 +46,30 @@ STRATEGY_ITEMS = [
 
 
 class PoINovelViews(JobSlotProperties, bpy.types.PropertyGroup):
-    strategy: EnumProperty(name="Strategy", items=STRATEGY_ITEMS, default=DEFAULTS["novel"]["strategy"],
-                           description="How the novel cameras are placed")
-    count: IntProperty(name="Count", description=schema_description("novel.count") + ", locked cameras included",
-                       min=1, default=DEFAULTS["novel"]["count"])
-    seed: IntProperty(name="Seed", min=0, default=DEFAULTS["novel"]["seed"],
-                      description=schema_description("novel.seed") + ": the same seed gives the same cameras")
-    neighbours: IntProperty(name="Neighbours", description="Nearest poses to interpolate towards", min=0, default=4)
-    gap_factor: FloatProperty(name="Gap Factor", description=schema_description("novel.gap_factor"), min=1.01,
-                              default=DEFAULTS["novel"]["gap_factor"])
-    max_translation: FloatProperty(name="Max Offset", description=schema_description("novel.max_translation"),
-                                   min=0.0, default=DEFAULTS["novel"]["max_translation"], subtype="DISTANCE",
-                                   unit="LENGTH")
+    # every novel.* setting: default, range and tooltip from the config schema (as run.py samples)
+    strategy: schema_property(EnumProperty, "novel.strategy", name="Strategy", items=STRATEGY_ITEMS,
+                              description="How the novel cameras are placed")
+    count: schema_property(IntProperty, "novel.count", name="Count", suffix=", locked cameras included")
+    seed: schema_property(IntProperty, "novel.seed", name="Seed", suffix=": the same seed gives the same cameras")
+    neighbours: schema_property(IntProperty, "novel.neighbours", name="Neighbours", short=True)
+    gap_factor: schema_property(FloatProperty, "novel.gap_factor", name="Gap Factor", above=0.01)
+    max_translation: schema_property(FloatProperty, "novel.max_translation", name="Max Offset", subtype="DISTANCE",
+                                     unit="LENGTH")
     # an angle in Blender's way (radians inside, degrees shown); max_rotation_deg below for the pipeline
-    max_rotation: FloatProperty(name="Max Turn", description=schema_description("novel.max_rotation_deg"),
-                                min=0.0, max=math.pi, default=math.radians(DEFAULTS["novel"]["max_rotation_deg"]),
-                                subtype="ANGLE", unit="ROTATION")
-    margin: FloatProperty(name="Margin", description="Growth of the camera-centre box", min=0.0, default=0.25,
-                          subtype="DISTANCE", unit="LENGTH")
+    max_rotation: schema_property(FloatProperty, "novel.max_rotation_deg", name="Max Turn", scale=math.pi / 180,
+                                  subtype="ANGLE", unit="ROTATION")
+    margin: schema_property(FloatProperty, "novel.margin", name="Margin", subtype="DISTANCE", unit="LENGTH",
+                            short=True)
     use_box: BoolProperty(name="Custom Box", description="Keep cameras inside the box below instead", default=False)
     box_min: FloatVectorProperty(name="Box Min", size=3, subtype="XYZ", unit="LENGTH", default=(-1.0, -1.0, -1.0),
                                  description="Lowest corner of the box the novel cameras stay in")
     box_max: FloatVectorProperty(name="Box Max", size=3, subtype="XYZ", unit="LENGTH", default=(1.0, 1.0, 1.0),
                                  description="Highest corner of the box the novel cameras stay in")
-    min_distance: FloatProperty(name="Min Distance", description="Nearest geometry in view at least this far",
-                                min=0.0, default=0.10, subtype="DISTANCE", unit="LENGTH")
-    min_coverage: FloatProperty(name="Min Coverage", min=0.0, max=1.0, default=0.25, subtype="FACTOR",
-                                description=schema_description("novel.min_coverage", short=True))
-    candidates: IntProperty(name="Candidates", description="Fisher: candidate poses scored", min=1, default=200)
+    min_distance: schema_property(FloatProperty, "novel.min_distance", name="Min Distance", subtype="DISTANCE",
+                                  unit="LENGTH", short=True)
+    min_coverage: schema_property(FloatProperty, "novel.min_coverage", name="Min Coverage", subtype="FACTOR",
+                                  short=True)
+    candidates: schema_property(IntProperty, "novel.candidates", name="Candidates")
     model_path: StringProperty(name="Gaussian Model", description="Fisher: trained 3DGS .ply", subtype="FILE_PATH")
     jobs_dir: StringProperty(name="Jobs Folder", subtype="DIR_PATH", default="//poi_jobs",
                              description="Fisher: each sampling job gets its own folder in here")

@@ -11,7 +11,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, Po
 
 from ..pipeline.views import refine
 from ..pipeline.core.errors import PoIError, StageError
-from .common import SidebarPanel, report_poi_errors, schema_description, wrapped_label
+from .common import SidebarPanel, report_poi_errors, schema_description, schema_property, wrapped_label
 from .preferences import get_preferences
 
 
@@ -25,8 +25,8 @@ MODEL_ITEMS = [
 
 
 class PoIRefineSettings(bpy.types.PropertyGroup):
-    backend: EnumProperty(name="Refiner", items=_BACKEND_ITEMS, default="none",
-                          description="Diffusion model that cleans rendered novel views (Refined EXR layer)")
+    backend: schema_property(EnumProperty, "render.refiner", name="Refiner", items=_BACKEND_ITEMS,
+                             description="What cleans the rendered novel views (their Refined EXR layer)")
     model: EnumProperty(name="Weights", items=MODEL_ITEMS, default="nvidia/difix_ref",
                         description=schema_description("render.refiner_model"))
     model_folder: StringProperty(name="Folder", subtype="DIR_PATH", default="",
@@ -50,16 +50,13 @@ class PoIRefineSettings(bpy.types.PropertyGroup):
         default=False)
     status: StringProperty(name="Status", default="", description="What the last Check Refiner found")
     # warp: colours from the nearest mapping photos through the Gaussian model's depth (docs/refine.md)
-    warp_k: IntProperty(name="Photos", min=1, max=16, default=4,
-                        description="How many nearest mapping photos each novel view is warped from")
-    warp_tolerance: FloatProperty(name="Depth Tolerance", min=0.001, max=1.0, default=0.05, subtype="FACTOR",
-                                  description="A photo sees the point when its depth agrees within this share")
-    warp_blend: EnumProperty(name="Blend", default="angle", description="How the photos that see a point are "
-                             "combined", items=[
+    warp_k: schema_property(IntProperty, "refiner_options.warp.k", name="Photos", soft_max=16)
+    warp_tolerance: schema_property(FloatProperty, "refiner_options.warp.depth_tolerance", name="Depth Tolerance",
+                                    above=0.001, soft_max=1.0, subtype="FACTOR", short=True)
+    warp_blend: schema_property(EnumProperty, "refiner_options.warp.blend", name="Blend", short=True, items=[
         ("angle", "By Angle", "Blend the photos that see the point, closer viewing angle weighs more"),
         ("best", "Best Photo", "Take the photo with the closest viewing angle"),
     ])
-
 
 def online_access() -> bool:
     """Blender's 'Allow Online Access' (4.2+); older Blender has no such policy."""

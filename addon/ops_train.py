@@ -13,8 +13,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
 from ..pipeline.blender import jobs as blender_jobs
-from ..pipeline.core.config import DEFAULTS
-from .common import JobSlotProperties, SidebarPanel, report_poi_errors, schema_description, wrapped_label
+from .common import JobSlotProperties, SidebarPanel, report_poi_errors, schema_property, wrapped_label
 from .preferences import get_preferences, job_python_preference
 
 MODES = [
@@ -37,20 +36,16 @@ class PoITrainJob(JobSlotProperties, bpy.types.PropertyGroup):
                                   "(Open Workspace loads it)", subtype="DIR_PATH", default="//poi_workspace")
     image_dir: StringProperty(name="Images", description="Folder of the capture's photos (default: the folder "
                               "recorded at import)", subtype="DIR_PATH", default="")
-    gaussian_iterations: IntProperty(name="3DGS Iterations", min=1, default=DEFAULTS["gaussians"]["iterations"],
-                                     description=schema_description("gaussians.iterations")
-                                     + " (when no Gaussian model is imported)")
+    gaussian_iterations: schema_property(IntProperty, "gaussians.iterations", name="3DGS Iterations",
+                                         suffix=" (when no Gaussian model is imported)")
     jobs_dir: StringProperty(name="Jobs Folder", description="Each job of another kind (scripts: "
                              "poi.train_start(kind=..)) gets its own folder in here", subtype="DIR_PATH",
                              default="//poi_jobs")
-    mode: EnumProperty(name="Mode", items=MODES, default=DEFAULTS["scr"]["mode"],
-                       description="Which pixels the scene coordinate regressor trains on")
-    iterations: IntProperty(name="Iterations", min=1, default=DEFAULTS["scr"]["iterations"],
-                            description=schema_description("scr.iterations", "Scene coordinate regression: ",
-                                                           short=True))
-    seed: IntProperty(name="Seed", min=0, default=DEFAULTS["scr"]["seed"],
-                      description=schema_description("scr.seed", "Scene coordinate regression: "))
-
+    mode: schema_property(EnumProperty, "scr.mode", name="Mode", items=MODES,
+                          description="Which pixels the scene coordinate regressor trains on")
+    iterations: schema_property(IntProperty, "scr.iterations", name="Iterations",
+                                prefix="Scene coordinate regression: ", short=True)
+    seed: schema_property(IntProperty, "scr.seed", name="Seed", prefix="Scene coordinate regression: ")
 
 def _slot(scene):
     return getattr(scene, "poi_train", None)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from .common import schema_description, wrapped_label
+from .common import schema_property, wrapped_label
 
 # The add-on's module name: the package above ``addon`` (``bl_ext.<repo>.poi_filter`` as an extension).
 ADDON_PACKAGE = __package__.rpartition(".")[0]
@@ -13,11 +13,11 @@ ADDON_PACKAGE = __package__.rpartition(".")[0]
 class PoIPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_PACKAGE
 
-    python_executable: StringProperty(
+    python_executable: schema_property(
+        StringProperty, "job.python",
         name="Job Python",
-        description=schema_description("job.python") + "; it needs PoI's packages (torch) for training and rendering",
+        suffix="; it needs PoI's packages (torch) for training and rendering",
         subtype="FILE_PATH",
-        default="",
     )
     device: EnumProperty(
         name="Device",

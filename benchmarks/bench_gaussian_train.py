@@ -43,7 +43,7 @@ def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_q
     if marker.exists():
         return read_capture_json(marker)
     cfg = SyntheticCaptureConfig(n_mapping=n_mapping, n_query=n_query, width=width, height=height,
-                                 n_mapping_up=n_mapping_up)
+                                 n_mapping_up=n_mapping_up, gap_views=0)
     return render_synthetic_capture(folder, cfg)
 
 

@@ -549,7 +549,7 @@ def _train_small_maupertuis_model(maupertuis: Path, out: Path) -> Path:
 
     capture, _ = colmap_io.read_model(maupertuis / "reconstruction", image_dir=maupertuis / "images")
     config = TrainConfig.for_iterations(300, max_side=128, sh_degree=0, backend="cpu", num_threads=1,
-                                        max_gaussians=30000, exposure=False)
+                                        max_gaussians=30000, exposure=False, densify_from=5, densify_every=20)
     model, _, _ = train_gaussians(capture, config)
     return write_ply(out, model)
 

@@ -9,9 +9,13 @@ import pytest
 import torch
 
 from pipeline.core.camera import PinholeCamera, look_at_pose
-from pipeline.core.errors import InputError
+from pipeline.core.errors import ConfigError, InputError
 from pipeline.gaussians.exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
 from pipeline.gaussians import train as gt
+
+# The 150-iteration trainer tests' own schedule (densifying from step 2, every 20) and SH degree:
+# the pipeline's short-run floors (gaussians.train.schedule) would not densify a 150-step run at all.
+SHORT_RUN = dict(sh_degree=3, densify_from=2, densify_every=20, max_side=0)
 
 torch.set_num_threads(2)
 
@@ -83,16 +87,17 @@ def test_depth_loss_is_the_relative_error_where_target_and_render_exist():
 
 
 def test_schedule_compresses_inria_fractions_and_lr_decays_to_final():
-    cfg = gt.TrainConfig.for_iterations(3000)
+    cfg = gt.TrainConfig.for_iterations(3000, sh_degree=3)
     assert (cfg.densify_from, cfg.densify_until, cfg.densify_every, cfg.opacity_reset_every,
-            cfg.sh_increase_every) == (50, 1500, 20, 500, 100)
+            cfg.sh_increase_every) == (50, 1500, 50, 500, 100)
+    assert gt.TrainConfig(iterations=3000, sh_degree=3) == cfg  # unset schedule fields follow iterations
     full = gt.TrainConfig.for_iterations(30_000)
     assert (full.densify_every, full.opacity_reset_every, full.densify_until) == (100, 3000, 15_000)
     assert [gt.active_sh_degree(cfg, i) for i in (0, 99, 100, 250, 2999)] == [0, 0, 1, 2, 3]
     assert gt.position_lr(cfg, 0, 2.0) == pytest.approx(1.6e-4 * 2.0)
     assert gt.position_lr(cfg, 3000, 2.0) == pytest.approx(1.6e-6 * 2.0)
     assert gt.position_lr(cfg, 1500, 2.0) == pytest.approx(math.sqrt(1.6e-4 * 1.6e-6) * 2.0)
-    with pytest.raises(ValueError, match="unknown training settings: bogus"):
+    with pytest.raises(ConfigError, match="unknown training settings: bogus"):
         gt.TrainConfig.from_dict({"bogus": 1})
 
 
@@ -306,7 +311,7 @@ def tiny_room(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("room")
     return render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=16, n_query=4, width=64, height=48,
-                                                                sparse_points=2000), progress=lambda name: None)
+                                                                sparse_points=2000, gap_views=0), progress=lambda name: None)
 
 
 def _images(capture, views):
@@ -327,7 +332,7 @@ def test_training_reaches_heldout_psnr_and_learns_exposure_changes(tiny_room, tm
     images = _images(tiny_room, mapping)
     for v in mapping[1::2]:
         images[v.name] = (images[v.name].astype(np.float32) * 0.6).astype(np.uint8)
-    cfg = gt.TrainConfig.for_iterations(150, max_gaussians=6000, num_threads=2, lr_exposure=1e-2)
+    cfg = gt.TrainConfig.for_iterations(150, max_gaussians=6000, num_threads=2, lr_exposure=1e-2, **SHORT_RUN)
     model, exposure, stats = gt.train_gaussians(tiny_room, cfg, images=images, progress=lambda *a, **k: None)
     assert stats["status"] == "finished" and stats["iteration"] == 150
     assert stats["cloned"] + stats["split"] > 0 and model.num_gaussians > 2000
@@ -431,7 +436,7 @@ def test_depth_supervision_improves_heldout_depth(tiny_room, tmp_path):
     assert sorted(depths) == sorted(v.name for v in mapping)
     errors = {}
     for weight in (0.0, 1.0):
-        cfg = gt.TrainConfig.for_iterations(150, max_gaussians=6000, num_threads=2, lambda_depth=weight)
+        cfg = gt.TrainConfig.for_iterations(150, max_gaussians=6000, num_threads=2, lambda_depth=weight, **SHORT_RUN)
         model, _, _ = gt.train_gaussians(tiny_room, cfg, depths=depths, progress=lambda *a, **k: None)
         rel = []
         for q in queries:

@@ -232,12 +232,12 @@ def test_gaps_on_a_path_without_gaps_is_a_clear_error(kitchen):
     with pytest.raises(InputError, match=r"/data/even_path: novel.strategy = 'gaps': the path of the 6 anchors has "
                                          r"no step longer than 3 x its median step"):
         sample_novel_views(even, SamplingSettings(strategy="gaps", count=3))
-    with pytest.raises(InputError, match="gap_factor must exceed 1"):
+    with pytest.raises(InputError, match=r"novel\.gap_factor: expected a number > 1, got 1\.0"):
         SamplingSettings(strategy="gaps", gap_factor=1.0).validate()
 
 
 def test_bad_settings_are_rejected():
-    with pytest.raises(InputError, match="strategy must be one of"):
+    with pytest.raises(InputError, match=r"novel\.strategy: must be one of neighbourhood, gaps"):
         SamplingSettings(strategy="random").validate()
     with pytest.raises(InputError, match="box_min .* exceeds box_max"):
         SamplingSettings(box_min=(0, 0, 1), box_max=(1, 1, 0)).validate()

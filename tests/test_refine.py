@@ -487,7 +487,10 @@ def ops_refine(fresh_bpy, tmp_path):
 def test_refine_panel_settings_licence_gate_and_check_operator(fresh_bpy, ops_refine, tiny_difix, monkeypatch, tmp_path):
     bpy = fresh_bpy
     s = bpy.context.scene.poi_refine
-    assert s.backend == "none"
+    from pipeline.core.config import SCHEMA
+
+    assert s.backend == SCHEMA["render.refiner"].default  # the panel starts where run.py does
+    s.backend = "none"
     assert ops_refine.refine_settings(bpy.context) == {"refiner": "none", "refiner_model": "", "refiner_options": {}}
     s.backend = "difix"
     with pytest.raises(ops_refine.StageError, match="accept the weights. licence"):

@@ -238,7 +238,7 @@ def test_bad_config_and_missing_novel_views(tiny_scene):
         SCRConfig.from_dict({"head_depth": 3})
     with pytest.raises(InputError, match="mode 'poi' needs novel views"):
         train_scr(dict(TINY, mode="poi"), mapping, [])
-    with pytest.raises(InputError, match="mode must be one of"):
+    with pytest.raises(InputError, match=r"scr\.mode: must be one of base, poa, por, poi \(got 'all'\)"):
         SCRConfig.from_dict({"mode": "all"})
 
 

@@ -227,7 +227,7 @@ def test_queries_sit_in_gaps_of_the_mapping_path():
     """``gap_views`` leaves the mapping positions nearest each query out of the ring: the same
     number of mapping views, the queries unchanged, and every query farther along the ring from its
     nearest mapping camera than without gaps."""
-    cfg = SyntheticCaptureConfig(n_mapping=48, n_query=8)
+    cfg = SyntheticCaptureConfig(n_mapping=48, n_query=8, gap_views=0)
     plain_map, plain_query = camera_path(cfg)
     gap_map, gap_query = camera_path(SyntheticCaptureConfig(n_mapping=48, n_query=8, gap_views=3))
     assert len(gap_map) == 48 and [v.name for v in gap_map] == [f"map_{i:03d}" for i in range(48)]

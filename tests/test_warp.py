@@ -36,7 +36,7 @@ def room(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("warp_room")
     cap = render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=24, n_query=4, width=160, height=120,
-                                                               samples=32))
+                                                               samples=32, gap_views=0))
     images = {v.name: cv2.imread(str(out / v.image_path))[..., ::-1].astype(np.float32) / 255.0 for v in cap.views}
     depths = {v.name: load_depth(cap, v) for v in cap.views}
     mapping = cap.views_of_kind("mapping")

@@ -20,7 +20,7 @@ import contextlib
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ import numpy as np
 from ..core.camera import PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose
 from ..core.capture import Capture, View, read_capture_json, write_capture_json  # noqa: F401 (re-exported)
 from ..core.color import linear_to_srgb
+from ..core.config import check_value, schema_default
 from ..core.depth import depth_path, sparse_points_from_depth
 from .photo_textures import PhotoCrop, PhotoMosaic, PhotoSource, fill_image, tiles_of
 
@@ -40,26 +41,39 @@ TEMPLATE_MIN_VERSION = (5, 0, 0)  # the Blender version that saved demo_room.ble
 DEMO_ROOM_BLEND = Path(__file__).resolve().parents[2] / "blend_templates" / "demo_room.blend"  # x, y, z extent in metres; floor at z = 0, centred on x = y = 0
 
 
+def _d(name: str):
+    return schema_default(f"demo.{name}")
+
+
 @dataclass(frozen=True)
 class SyntheticCaptureConfig:
-    n_mapping: int = 24
-    n_query: int = 8
-    width: int = 160
-    height: int = 120
-    fov_deg: float = 75.0
-    samples: int = 4
-    seed: int = 0
-    sparse_points: int = 4000
+    """The demo room's capture: one field per ``demo.*`` key of the config schema, whose defaults
+    these are (pipeline.core.config.SCHEMA; the demo command's preset lays its own over them)."""
+
+    n_mapping: int = _d("n_mapping")
+    n_query: int = _d("n_query")
+    width: int = _d("width")
+    height: int = _d("height")
+    fov_deg: float = _d("fov_deg")
+    samples: int = _d("samples")
+    seed: int = _d("seed")
+    sparse_points: int = _d("sparse_points")
     # Extra mapping cameras looking up (pitch +0.3 rad over the first ring, same ellipse, headings
     # shifted by half a step): n_mapping_up more views that observe the tops of the walls.
-    n_mapping_up: int = 0
+    n_mapping_up: int = _d("n_mapping_up")
     # Gaps in the mapping trajectory: the ring gets gap_views more positions per query, and the
     # gap_views positions nearest each query are left out (0: queries between mapping views).
-    gap_views: int = 0
+    gap_views: int = _d("gap_views")
     # Queries off the mapping path: their centres lie on the ellipse's semi-axes grown by this much
     # (metres) for even-numbered queries and shrunk by it for odd ones (nearer the walls / farther
     # from them than any mapping camera: places the capture missed, which novel views can reach).
-    query_offset: float = 0.0
+    query_offset: float = _d("query_offset")
+
+    @classmethod
+    def from_config(cls, demo: dict) -> "SyntheticCaptureConfig":
+        """The capture of a config's ``[demo]`` section, checked by the schema; keys it leaves out
+        (the optional ones) keep the schema's defaults."""
+        return cls(**{f.name: check_value(f"demo.{f.name}", demo[f.name]) for f in fields(cls) if f.name in demo})
 
 
 # ------------------------------------------------------------------------------------- scene build
@@ -482,18 +496,19 @@ def quiet_stdout():
         os.close(devnull)
 
 
-def render_synthetic_capture(out_dir: str | os.PathLike, cfg: SyntheticCaptureConfig = SyntheticCaptureConfig(),
+def render_synthetic_capture(out_dir: str | os.PathLike, cfg: SyntheticCaptureConfig | None = None,
                              *, progress=None, blend_path: str | os.PathLike | None = None) -> Capture:
     """Render the demo room from the camera path into ``out_dir``.
 
     Writes ``images/<name>.png`` (sRGB 8-bit), ``depth/<name>.npy`` (float32 metres, camera z) and
     ``capture.json`` (poses and intrinsics, COLMAP convention). Returns the Capture with mapping and
     query views, and sparse points back-projected from the mapping depth maps (with colours and the
-    number of mapping views that see each point).
+    number of mapping views that see each point). ``cfg``: the schema's defaults when None.
     """
     import bpy
     import cv2
 
+    cfg = cfg if cfg is not None else SyntheticCaptureConfig()
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)

@@ -81,6 +81,8 @@ SCHEMA: dict[str, Key] = {
     "demo.gap_views": Key(int, 3, "demo room: mapping positions left out around each query (the queries sit in gaps "
                           "of the mapping trajectory, which novel views fill; 0: queries between mapping views)",
                           min=0),
+    "demo.n_mapping_up": Key(int, 0, "demo room: extra mapping views looking up (pitch +0.3 rad, headings between "
+                             "the ring's), which observe the tops of the walls", min=0, optional=True),
     "demo.query_offset": Key(float, 0.0, "demo room: the queries' distance off the mapping path (m; alternately "
                              "nearer the walls and farther from them than any mapping camera)", min=0, max=0.3,
                              optional=True),
@@ -114,9 +116,20 @@ SCHEMA: dict[str, Key] = {
     "novel.min_coverage": Key(float, 0.7, "keep a view only when the scene covers at least this share of the image "
                               "(mean accumulated opacity of the model). Formerly novel.min_opacity", min=0, max=1),
     "novel.seed": Key(int, 0, "random seed of the sampling", min=0),
+    "novel.neighbours": Key(int, 4, "neighbourhood: nearest poses each anchor is interpolated towards (pose distance; "
+                            "0: perturb the anchors themselves)", min=0, optional=True),
+    "novel.rotation_weight": Key(float, 0.5, "pose distance between two cameras: centre distance plus this times "
+                                 "their rotation angle (radians)", min=0, optional=True),
+    "novel.margin": Key(float, 0.25, "growth of the anchors' camera-centre box the novel cameras stay in (scene "
+                        "units)", min=0, optional=True),
+    "novel.min_distance": Key(float, 0.10, "nearest geometry in view at least this far (scene units)", min=0,
+                              optional=True),
+    "novel.candidates": Key(int, 200, "fisher: candidate poses scored", min=1, optional=True),
     # ------------------------------------------------------------------ render: novel views into EXRs
-    "render.refiner": Key(str, "none", "refinement of the renders: none, warp (mapping photos through the model's "
-                          "depth), difix (diffusion) or another registered backend (docs/refine.md)"),
+    "render.refiner": Key(str, "warp", "refinement of the renders: warp (mapping photos through the model's depth; "
+                          "the default: at least level with raw renders on every measured capture, better with "
+                          "gaps, sparse views and photos, docs/results.md), none (raw renders), difix (diffusion) "
+                          "or another registered backend (docs/refine.md)"),
     "render.reference_depth_scale": Key(int, 1, "refiners that need geometry (warp): render the mapping views' depth "
                                         "at 1/scale of their resolution (faster; the warp samples it nearest)",
                                         min=1, max=8, optional=True),
@@ -232,6 +245,23 @@ CONSTANTS: dict[str, Constant] = {
                                           "stored for invalid predictions"),
 }
 
+# Options of a refiner backend (``render.refiner_options`` when ``render.refiner`` names it), checked
+# like keys (pipeline/views/warp.py's WarpSettings and the add-on's Refine panel read them from here).
+REFINER_OPTIONS: dict[str, dict[str, Key]] = {
+    "warp": {
+        "k": Key(int, 4, "how many nearest mapping photos each novel view is warped from", min=1),
+        "depth_tolerance": Key(float, 0.05, "a photo sees the point when its depth agrees within this share "
+                               "(relative tolerance of the visibility test)", gt=0),
+        "blend": Key(str, "angle", "how the photos that see a point are combined; angle: a blend, the closer "
+                     "viewing angle weighing more; best: the photo with the closest viewing angle",
+                     choices=("angle", "best")),
+        "min_depth": Key(float, 0.05, "depths (novel and reference camera z, m) at or below this count as no depth "
+                         "or behind the camera", min=0),
+        "depth": Key(str, "median", "which rendered depth the warp uses; median keeps edges, mean is the "
+                     "alpha-weighted expected depth", choices=("median", "mean")),
+    },
+}
+
 # Old names: mapped to the new key with a one-line warning (printed once per key and process).
 RENAMED = {"novel.min_opacity": "novel.min_coverage", "gaussians.image_width": "gaussians.max_side"}
 # Keys nothing reads any more: dropped with a one-line warning (old workspaces' config.json has them).
@@ -243,6 +273,15 @@ _WARNED: set = set()
 def schema_default(key: str):
     """The default of ``key`` (a copy), for the code that reads the key (SCRConfig, BufferConfig)."""
     return copy.deepcopy(SCHEMA[key].default)
+
+
+def setting_spec(name: str) -> Key:
+    """The :class:`Key` of a config key, or of a refiner's option named
+    ``refiner_options.<backend>.<option>`` (:data:`REFINER_OPTIONS`)."""
+    if name.startswith("refiner_options."):
+        _, backend, option = name.split(".", 2)
+        return REFINER_OPTIONS[backend][option]
+    return SCHEMA[name]
 
 
 def _defaults() -> dict:
@@ -365,7 +404,15 @@ def check_value(key: str, value, path=None):
     """``value`` of ``key`` normalised (an int for a float key becomes a float; a float with no
     fraction for an int key an int); ConfigError when the schema does not allow it. Strings are
     never converted to numbers or booleans."""
-    spec = SCHEMA[key]
+    return check_setting(key, SCHEMA[key], value, path)
+
+
+def check_setting(name: str, spec: Key, value, path=None):
+    """:func:`check_value` for any :class:`Key` (a refiner option, a schema key): the value
+    normalised, or a ConfigError naming ``name``. A numpy scalar counts as its Python value."""
+    if type(value).__module__ == "numpy" and hasattr(value, "item") and getattr(value, "ndim", None) == 0:
+        value = value.item()
+    key = name
     if value is None and spec.nullable:
         return None
 
@@ -567,6 +614,13 @@ def markdown() -> str:
                 continue
             default = _md_value(spec.default)
             cells = [f"`{key}`", _describe(spec), "*unset:* " + default if spec.optional else default, spec.meaning]
+            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    for backend, options in REFINER_OPTIONS.items():
+        lines += ["", f"## render.refiner_options of the {backend} refiner", "",
+                  f"Checked like the keys above when `render.refiner = \"{backend}\"`; an unset option takes its "
+                  "default.", "", "| option | type | default | meaning |", "|---|---|---|---|"]
+        for name, spec in options.items():
+            cells = [f"`{name}`", _describe(spec), _md_value(spec.default), spec.meaning]
             lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     lines += ["", "## Fixed constants", "", "Not settable; pipeline/scr/loss.py reads them from the schema.", "",
               "| name | value | meaning |", "|---|---|---|"]

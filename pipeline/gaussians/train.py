@@ -9,8 +9,8 @@
 * Resumable checkpoints (atomic), a job entry point :func:`run_job` for background jobs, and the
   plain API :func:`train_gaussians`.
 
-The schedule defaults are INRIA's for 30k iterations; :meth:`TrainConfig.for_iterations` scales
-them to a shorter run (CPU training of a small scene at reduced resolution).
+The schedule is INRIA's for 30k iterations scaled to the run (:func:`schedule`, CPU training of a
+small scene at reduced resolution); the settings that are config keys default to the schema's.
 """
 from __future__ import annotations
 
@@ -26,7 +26,8 @@ import torch.nn.functional as F
 
 from ..core.atomic import torch_save_atomic
 from ..core.camera import PinholeCamera, resize_nearest
-from ..core.errors import InputError, StageError
+from ..core.config import check_value, schema_default
+from ..core.errors import ConfigError, InputError, StageError
 from .exposure import ExposureModel, luminance_histogram, save_exposure_model
 from .model import GaussianModel, write_ply
 
@@ -37,16 +38,41 @@ CHECKPOINT_FORMAT = "poi-3dgs-checkpoint-1"
 
 # ============================================================================ configuration
 
+# TrainConfig fields that are config keys (``[gaussians]``): their defaults and ranges are the schema's.
+SCHEMA_FIELDS = {"iterations": "gaussians.iterations", "max_side": "gaussians.max_side",
+                 "sh_degree": "gaussians.sh_degree", "max_gaussians": "gaussians.max_gaussians",
+                 "backend": "gaussians.backend", "seed": "gaussians.seed", "lambda_depth": "gaussians.depth_weight"}
+INRIA_ITERATIONS = 30_000  # the run INRIA's schedule below is written for
+# The schedule: INRIA's values at 30k iterations, scaled to the run (same fractions), with floors
+# for short runs: densification starts after and is spaced by at least 50 steps (statistics over
+# enough renders; more often, a 300-step run grew its model 80x), and opacity is reset at most every
+# 500 iterations (it needs that long to recover), so runs shorter than that never reset.
+SCHEDULE = {"sh_increase_every": (1000, 1), "densify_from": (500, 50), "densify_until": (15_000, 2),
+            "densify_every": (100, 50), "opacity_reset_every": (3000, 500)}
+
+
+def _d(name: str):
+    return schema_default(SCHEMA_FIELDS[name])
+
+
+def schedule(iterations: int) -> dict:
+    """:data:`SCHEDULE` scaled to ``iterations``: INRIA's values at 30k, each at least its floor."""
+    f = int(iterations) / INRIA_ITERATIONS
+    return {name: max(floor, round(value * f)) for name, (value, floor) in SCHEDULE.items()}
+
+
 @dataclass
 class TrainConfig:
-    """Settings of one training run. Defaults: INRIA 3DGS for 30k iterations."""
+    """Settings of one training run. The fields that are ``gaussians.*`` config keys
+    (:data:`SCHEMA_FIELDS`) default to the schema's values; the schedule fields left unset (None)
+    follow :func:`schedule` for ``iterations``; the rest are INRIA's 3DGS recipe."""
 
-    iterations: int = 30_000
+    iterations: int = _d("iterations")
     # Resolution: images are divided by ``downscale``, then capped so the longest side <= max_side (0: no cap).
     downscale: float = 1.0
-    max_side: int = 0
-    sh_degree: int = 3
-    sh_increase_every: int = 1000
+    max_side: int = _d("max_side")
+    sh_degree: int = _d("sh_degree")
+    sh_increase_every: int | None = None
     lambda_dssim: float = 0.2
     # Learning rates (means: times the scene extent, decayed exponentially to the final value).
     lr_means: float = 1.6e-4
@@ -56,17 +82,17 @@ class TrainConfig:
     lr_opacity: float = 0.05
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
-    # Densification and pruning.
-    densify_from: int = 500
-    densify_until: int = 15_000
-    densify_every: int = 100
+    # Densification and pruning (the schedule fields: None follows :func:`schedule`).
+    densify_from: int | None = None
+    densify_until: int | None = None
+    densify_every: int | None = None
     densify_grad_threshold: float = 2e-4  # norm of the mean-position gradient in NDC units
     percent_dense: float = 0.01  # clone below, split above this fraction of the scene extent
-    opacity_reset_every: int = 3000
+    opacity_reset_every: int | None = None
     prune_opacity: float = 0.005
     max_screen_size: float = 20.0  # pixels (at training resolution); applied after the first reset
     max_world_size: float = 0.1  # fraction of the scene extent
-    max_gaussians: int = 0  # 0: no cap; otherwise densification keeps the count below it
+    max_gaussians: int = _d("max_gaussians")  # 0: no cap; otherwise densification keeps the count below it
     init_opacity: float = 0.1
     # Initialisation when the capture has no sparse points.
     random_init_points: int = 20_000
@@ -74,7 +100,7 @@ class TrainConfig:
     # L1 error of the rendered expected depth where the render covers the pixel, weighted from
     # lambda_depth down to lambda_depth * lambda_depth_final_ratio (exponential, as INRIA's depth
     # regularisation); 0 turns it off.
-    lambda_depth: float = 0.0
+    lambda_depth: float = _d("lambda_depth")
     lambda_depth_final_ratio: float = 0.01
     # Exposure compensation.
     exposure: bool = True
@@ -82,38 +108,39 @@ class TrainConfig:
     lr_exposure: float = 1e-3
     # Rendering.
     background: tuple = (0.0, 0.0, 0.0)
-    backend: str = "auto"
+    backend: str = _d("backend")
     # Run control.
-    seed: int = 0
+    seed: int = _d("seed")
     checkpoint_every: int = 0  # 0: only on cancel and at the end
     num_threads: int = 0  # torch CPU threads; 0 leaves torch's setting alone
     log_every: int = 10
 
+    def __post_init__(self):
+        for name, value in schedule(self.iterations).items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+
     @classmethod
     def for_iterations(cls, iterations: int, **overrides) -> "TrainConfig":
-        """INRIA's schedule compressed to ``iterations`` (same fractions of the run), with floors
-        for short runs: statistics are gathered over at least 20 renders before densifying, and
-        opacity is reset at most every 500 iterations (it needs that long to recover), so runs
-        shorter than that never reset."""
-        f = iterations / 30_000.0
-        sched = dict(
-            iterations=int(iterations),
-            sh_increase_every=max(1, round(1000 * f)),
-            densify_from=max(1, round(500 * f)),
-            densify_until=max(2, round(15_000 * f)),
-            densify_every=min(100, max(20, round(100 * f))),
-            opacity_reset_every=max(500, round(3000 * f)),
-        )
-        sched.update(overrides)
-        return cls(**sched)
+        """The config of a run of ``iterations`` (:func:`schedule`), with ``overrides``."""
+        return cls(iterations=int(iterations), **overrides)
+
+    @classmethod
+    def from_config(cls, gaussians: dict, **overrides) -> "TrainConfig":
+        """The config of a ``[gaussians]`` section (checked by the schema; keys it leaves out keep
+        the schema's defaults), with ``overrides`` of the other fields."""
+        keys = {f: k.split(".", 1)[1] for f, k in SCHEMA_FIELDS.items()}
+        return cls.from_dict({**{f: gaussians[k] for f, k in keys.items() if k in gaussians}, **overrides})
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
+        """A config from its fields; an unknown one, or a config key's value outside the schema's
+        type and range, is a ConfigError naming it."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"unknown training settings: {', '.join(unknown)}")
-        data = dict(data)
+            raise ConfigError("gaussians", f"unknown training settings: {', '.join(unknown)}")
+        data = {k: check_value(SCHEMA_FIELDS[k], v) if k in SCHEMA_FIELDS else v for k, v in data.items()}
         if "background" in data:
             data["background"] = tuple(float(x) for x in data["background"])
         return cls(**data)
@@ -846,18 +873,12 @@ def evaluate_views(model: GaussianModel, exposure: ExposureModel | None, views, 
 # ============================================================================ job entry point
 
 def config_from_params(data: dict | None) -> TrainConfig:
-    """A config from job parameters: INRIA's schedule scaled to ``iterations`` unless
-    ``scale_schedule`` is false; every other key overrides a :class:`TrainConfig` field."""
+    """A config from job parameters: the schedule scaled to ``iterations`` (:func:`schedule`)
+    unless ``scale_schedule`` is false (INRIA's 30k schedule as it is); every other key is a
+    :class:`TrainConfig` field (:meth:`TrainConfig.from_dict`)."""
     data = dict(data or {})
-    scale = bool(data.pop("scale_schedule", True))
-    if "background" in data:
-        data["background"] = tuple(float(x) for x in data["background"])
-    if scale and "iterations" in data:
-        names = {f.name for f in dataclasses.fields(TrainConfig)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown training settings: {', '.join(unknown)}")
-        return TrainConfig.for_iterations(int(data.pop("iterations")), **data)
+    if not bool(data.pop("scale_schedule", True)):
+        data = {**schedule(INRIA_ITERATIONS), **data}
     return TrainConfig.from_dict(data)
 
 

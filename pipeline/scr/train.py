@@ -23,8 +23,8 @@ from ..core.atomic import torch_save_atomic, write_json_atomic
 from ..core.capture import views_digest
 from ..core.config import check_value, schema_default
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
-from ..core.errors import InputError
-from .poi_filter import MODES, PoIFilter
+from ..core.errors import ConfigError, InputError
+from .poi_filter import PoIFilter
 from .buffer import BufferConfig, FeatureBuffer, ViewImage, build_buffer, resolved_passes
 from .head import SCRHead, head_state
 from .loss import ace_loss, circle_tau, novel_weight, reprojection
@@ -90,10 +90,8 @@ class SCRConfig:
         unknown = set(d) - names
         bnames = {f.name for f in dataclasses.fields(BufferConfig)}
         if unknown or set(buf) - bnames:
-            raise InputError("config", f"unknown settings {sorted(unknown | (set(buf) - bnames))}")
-        if d.get("mode", cls.mode) not in MODES:
-            raise InputError("config", f"mode must be one of {MODES}, not {d['mode']!r}")
-        # types and ranges as the schema has them (a job's params are checked like a config)
+            raise ConfigError("scr", f"unknown settings {sorted(unknown | (set(buf) - bnames))}")
+        # types, ranges and choices as the schema has them (a job's params are checked like a config)
         d = {k: check_value(f"scr.{k}", v) for k, v in d.items()}
         buf = {k: check_value(f"scr.buffer.{k}", v) for k, v in buf.items()}
         return cls(buffer=BufferConfig(**buf), **d)

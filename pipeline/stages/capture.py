@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from ..core.capture import Capture, write_capture_json
-from ..core.config import schema_default
 from ..core.errors import InputError
 from ..runner.workspace import write_json_atomic
 from .base import Stage, StageContext
@@ -61,14 +60,11 @@ def write_colmap(views, points, colors, out_dir: Path, capture: Capture | None =
 
 
 def demo_capture_config(d: dict):
-    """The demo room's ``SyntheticCaptureConfig`` from the config's ``[demo]`` section."""
+    """The demo room's ``SyntheticCaptureConfig`` from the config's ``[demo]`` section (the schema's
+    keys and defaults)."""
     from ..blender.demo_room import SyntheticCaptureConfig
 
-    return SyntheticCaptureConfig(n_mapping=int(d["n_mapping"]), n_query=int(d["n_query"]), width=int(d["width"]),
-                                  height=int(d["height"]), samples=int(d["samples"]), seed=int(d["seed"]),
-                                  sparse_points=int(d["sparse_points"]), gap_views=int(d.get("gap_views", 0)),
-                                  fov_deg=float(d.get("fov_deg", schema_default("demo.fov_deg"))),
-                                  query_offset=float(d.get("query_offset", schema_default("demo.query_offset"))))
+    return SyntheticCaptureConfig.from_config(d)
 
 
 def _from_demo(ctx: StageContext) -> Capture:

@@ -26,14 +26,9 @@ def job(ctx: StageContext) -> dict:
         return {"imported": str(g["ply"]), "gaussians": int(model.num_gaussians)}
     capture = load_capture(ws)
     it = int(g["iterations"])
-    # INRIA's schedule compressed to the run, but densifying no more often than every 50 steps
-    # (a 300-step run would otherwise densify every step and grow 80x) and capped in count.
-    tc = TrainConfig.for_iterations(it, sh_degree=int(g["sh_degree"]), backend=g["backend"], seed=int(g["seed"]),
-                                    max_side=int(g["max_side"]), num_threads=2,
-                                    checkpoint_every=max(100, it // 10), max_gaussians=int(g["max_gaussians"]),
-                                    densify_every=max(50, round(100 * it / 30_000)),
-                                    densify_from=max(50, round(500 * it / 30_000)),
-                                    lambda_depth=float(g.get("depth_weight", 0.0)))
+    # the [gaussians] keys, the schedule scaled to the run (gaussians.train.schedule), checkpoints
+    # every tenth of the run
+    tc = TrainConfig.from_config(g, num_threads=2, checkpoint_every=max(100, it // 10))
     # The checkpoint is keyed by the settings and the training views (names, poses, image files:
     # views_digest): a run with other settings or another capture under the same names starts
     # afresh instead of resuming someone else's model.

@@ -16,12 +16,10 @@ from .capture import write_colmap
 
 
 def sampling_settings(cfg: dict):
+    """The sampler's settings from the config's ``novel`` section (the schema's keys and defaults)."""
     from ..views.sampling import SamplingSettings
 
-    n = cfg["novel"]
-    return SamplingSettings(strategy=n["strategy"], count=int(n["count"]), seed=int(n["seed"]),
-                            max_translation=float(n["max_translation"]), max_rotation_deg=float(n["max_rotation_deg"]),
-                            min_coverage=float(n["min_coverage"]), gap_factor=float(n["gap_factor"]))
+    return SamplingSettings.from_config(cfg["novel"])
 
 
 def _anchor_path(cfg: dict) -> Path | None:

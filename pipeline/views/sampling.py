@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from ..core.camera import matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix
 from ..core.capture import Capture, View
-from ..core.config import DEFAULTS
+from ..core.config import SCHEMA, check_value, schema_default
 from ..core.errors import InputError
 from .common import progress_bar, render_camera, views_from_json, views_to_json  # noqa: F401 (re-exported)
 
@@ -47,36 +47,41 @@ COVERAGE_GRID = 8  # cells per image side for the sparse-point coverage estimate
 
 # ---------------------------------------------------------------- settings
 
+def _d(name: str):
+    return schema_default(f"novel.{name}")
+
+
 @dataclass
 class SamplingSettings:
     """What the sampler is asked for; the add-on and ``pipeline/run.py`` fill the same fields.
 
-    Distances are in scene units (metres for 7-Scenes), angles in degrees.
+    Every field named like a ``novel.*`` key of :data:`pipeline.core.config.SCHEMA` takes its
+    default from it and is checked by it (:meth:`validate`), so the panel and ``run.py`` sample
+    alike. Distances are in scene units (metres for 7-Scenes), angles in degrees.
     """
 
-    # the defaults a user meets in the add-on's panel and in ``run.py`` alike (pipeline.core.config)
-    strategy: str = DEFAULTS["novel"]["strategy"]
-    count: int = DEFAULTS["novel"]["count"]
-    seed: int = DEFAULTS["novel"]["seed"]
+    strategy: str = _d("strategy")
+    count: int = _d("count")
+    seed: int = _d("seed")
     # neighbourhood: interpolate between each anchor and one of its k nearest neighbours in pose
     # space (distance = |dc| + rotation_weight * angle in radians), then perturb.
-    neighbours: int = 4
-    rotation_weight: float = 0.5
-    max_translation: float = DEFAULTS["novel"]["max_translation"]
-    max_rotation_deg: float = DEFAULTS["novel"]["max_rotation_deg"]
+    neighbours: int = _d("neighbours")
+    rotation_weight: float = _d("rotation_weight")
+    max_translation: float = _d("max_translation")
+    max_rotation_deg: float = _d("max_rotation_deg")
     # gaps: a step between consecutive anchors is a gap when its pose distance exceeds this many
     # times the median step (GAP_PERTURBATION says how far a view may stray from the jump).
-    gap_factor: float = DEFAULTS["novel"]["gap_factor"]
+    gap_factor: float = _d("gap_factor")
     # bounds: camera-centre box of the anchors grown by ``margin`` unless a user box is given.
-    margin: float = 0.25
+    margin: float = _d("margin")
     box_min: tuple | None = None
     box_max: tuple | None = None
     # geometry: nearest depth in view at least this; coverage at least this share of the image.
-    min_distance: float = 0.10
-    min_coverage: float = 0.25
+    min_distance: float = _d("min_distance")
+    min_coverage: float = _d("min_coverage")
     # fisher: candidate pool (drawn with ``candidate_spread`` times the perturbation bounds),
     # render size (long side) and random +-1 probes per candidate.
-    candidates: int = 200
+    candidates: int = _d("candidates")
     candidate_spread: float = 2.0
     fisher_resolution: int = 64
     fisher_probes: int = 2
@@ -84,19 +89,19 @@ class SamplingSettings:
     # rejection sampling: give up after count * this many rejected tries.
     max_tries_per_view: int = 50
 
+    @classmethod
+    def from_config(cls, novel: dict) -> "SamplingSettings":
+        """Settings from a config's ``novel`` section (checked by the schema); keys it leaves out,
+        and the optional ones, keep the schema's defaults."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: check_value(f"novel.{k}", v) for k, v in novel.items() if k in names})
+
     def validate(self) -> None:
-        if self.strategy not in STRATEGIES:
-            raise InputError("settings", f"strategy must be one of {STRATEGIES}, not {self.strategy!r}")
-        if self.count < 1:
-            raise InputError("settings", f"count must be at least 1, not {self.count}")
-        if self.gap_factor <= 1.0:
-            raise InputError("settings", f"gap_factor must exceed 1 (a gap is longer than the median step), "
-                                         f"not {self.gap_factor}")
-        for name in ("max_translation", "max_rotation_deg", "margin", "min_distance", "rotation_weight"):
-            if getattr(self, name) < 0:
-                raise InputError("settings", f"{name} must not be negative ({getattr(self, name)})")
-        if not 0.0 <= self.min_coverage <= 1.0:
-            raise InputError("settings", f"min_coverage must lie in [0, 1], not {self.min_coverage}")
+        """The schema's types and ranges for every ``novel.*`` field (a ConfigError naming the
+        key), and a user box given whole and in order."""
+        for f in fields(self):
+            if f"novel.{f.name}" in SCHEMA:
+                check_value(f"novel.{f.name}", getattr(self, f.name))
         if (self.box_min is None) != (self.box_max is None):
             raise InputError("settings", "give both box_min and box_max, or neither")
         if self.box_min is not None and np.any(np.asarray(self.box_min, float) > np.asarray(self.box_max, float)):

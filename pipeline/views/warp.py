@@ -26,19 +26,21 @@ accepts (and pixels without a valid depth or with alpha 0) keep the render.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, fields
 from typing import Sequence
 
 import numpy as np
 
 from ..core.camera import PinholeCamera, resize_nearest
+from ..core.config import REFINER_OPTIONS, check_setting
 from ..core.errors import ConfigError, InputError, StageError
 from .refiner_base import ReferenceView, RefineRequest, RefineResult, Refiner, check_image, pose_scores
 
-BLEND_MODES = ("angle", "best")
-DEPTH_KINDS = ("median", "mean")
 OPTION_KEY = "render.refiner_options"
+# defaults, types and ranges of the options: the config schema's (pipeline.core.config.REFINER_OPTIONS)
+OPTIONS = REFINER_OPTIONS["warp"]
+BLEND_MODES = OPTIONS["blend"].choices
+DEPTH_KINDS = OPTIONS["depth"].choices
 
 
 # ---------------------------------------------------------------- settings
@@ -53,33 +55,19 @@ class WarpSettings:
     the accepted references) or ``"best"`` (the single best accepted reference); ``min_depth``:
     depths (novel and reference camera z, metres) at or below it count as no depth / behind the
     camera; ``depth``: which render depth to warp with, ``"median"`` (keeps edges) or ``"mean"``
-    (the alpha-weighted expected depth).
+    (the alpha-weighted expected depth). Defaults and ranges: the schema's.
     """
 
-    k: int = 4
-    depth_tolerance: float = 0.05
-    blend: str = "angle"
-    min_depth: float = 0.05
-    depth: str = "median"
+    k: int = OPTIONS["k"].default
+    depth_tolerance: float = OPTIONS["depth_tolerance"].default
+    blend: str = OPTIONS["blend"].default
+    min_depth: float = OPTIONS["min_depth"].default
+    depth: str = OPTIONS["depth"].default
 
     def __post_init__(self):
-        def bad(name, problem):
-            raise ConfigError(f"{OPTION_KEY}.{name}", problem)
-
-        if isinstance(self.k, bool) or not isinstance(self.k, (int, np.integer)) or self.k < 1:
-            bad("k", f"expected a whole number of reference views >= 1, got {self.k!r}")
-        for name in ("depth_tolerance", "min_depth"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
-                bad(name, f"expected a finite number, got {v!r}")
-        if not self.depth_tolerance > 0:
-            bad("depth_tolerance", f"expected a relative tolerance > 0 (e.g. 0.05), got {self.depth_tolerance!r}")
-        if not self.min_depth >= 0:
-            bad("min_depth", f"expected a depth in metres >= 0, got {self.min_depth!r}")
-        if self.blend not in BLEND_MODES:
-            bad("blend", f"expected one of {', '.join(BLEND_MODES)}, got {self.blend!r}")
-        if self.depth not in DEPTH_KINDS:
-            bad("depth", f"expected one of {', '.join(DEPTH_KINDS)}, got {self.depth!r}")
+        for f in fields(self):  # checked and normalised by the schema (ConfigError naming the option)
+            object.__setattr__(self, f.name, check_setting(f"{OPTION_KEY}.{f.name}", OPTIONS[f.name],
+                                                           getattr(self, f.name)))
 
     @classmethod
     def from_options(cls, **options) -> "WarpSettings":
