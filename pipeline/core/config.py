@@ -68,8 +68,8 @@ SCHEMA: dict[str, Key] = {
     # ------------------------------------------------------------------ demo: the demo room's capture
     # SCR needs the 320x240 (its features are 8x8 cells; at 160x120 it did not localise at all); 48
     # mapping views keep the 3DGS model's held-out views covered.
-    "demo.n_mapping": Key(int, 96, "demo room: number of mapping views (the photo room's gap queries: 8.7 cm with 96, "
-                          "18.8 cm with 48, base mode, docs/results.md)", min=1),
+    "demo.n_mapping": Key(int, 96, "demo room: number of mapping views (fewer leave the gap queries unseen: "
+                          "docs/results.md)", min=1),
     "demo.n_query": Key(int, 8, "demo room: number of query views", min=0),
     "demo.width": Key(int, 320, "demo room: image width (px); SCR needs 320x240, its features are 8x8 cells", min=8),
     "demo.height": Key(int, 240, "demo room: image height (px)", min=8),
@@ -150,8 +150,7 @@ SCHEMA: dict[str, Key] = {
     "scr.mode": Key(str, "poi", "base: mapping pixels only; poa: every novel pixel too; por: por_count random novel "
                     "pixels; poi: the novel pixels the PoI filter keeps", choices=("base", "poa", "por", "poi")),
     "scr.seed": Key(int, 0, "random seed of the buffer and the training", min=0),
-    # measured on redkitchen (docs/scr.md): 6000 beat 2000 for every mode (base 1.87 -> 1.42 cm,
-    # 3 seeds) and let the PoI gate open on a trained head, at ~190 s on 2 cores
+    # 6000 beat 2000 on redkitchen for every mode and lets the PoI gate open on a trained head (docs/scr.md)
     "scr.iterations": Key(int, 6000, "training iterations (each batch_size pixels); 6000 beat 2000 on redkitchen for "
                           "every mode (docs/scr.md)", min=1),
     "scr.encoder": Key(str, "xfeat", "frozen feature encoder: xfeat (weights shipped) or ace (weights supplied by "
@@ -195,7 +194,7 @@ SCHEMA: dict[str, Key] = {
                          nullable=True, optional=True),
     "scr.autocast": Key(bool, None, "mixed precision: float16 on CUDA, bfloat16 on CPU; null / unset: by the hardware, on "
                         "CUDA and on a CPU that computes bfloat16 natively (AVX512-BF16, AMX), float32 on other "
-                        "CPUs (emulated bfloat16 measured 16-24x slower than float32, docs/scr.md)", nullable=True, optional=True),
+                        "CPUs (emulated bfloat16 is far slower than float32, docs/scr.md)", nullable=True, optional=True),
     "scr.checkpoint_every": Key(int, 500, "iterations between checkpoints (0: none); the train stage uses a tenth "
                                 "of the run (at least 50) when unset", min=0, optional=True),
     "scr.report_every": Key(int, 50, "iterations between progress reports", min=1, optional=True),
@@ -233,6 +232,32 @@ SCHEMA: dict[str, Key] = {
     # ------------------------------------------------------------------ evaluate, job
     "evaluate.ransac": Key(str, "poselib", "PnP RANSAC solver of the localisation; poselib measured more accurate "
                            "than cv2 USAC (docs/scr.md)", choices=("cv2", "poselib")),
+    # evaluate.refine*: test-time pose refinement against a view made at the SCR pose (pipeline/scr/pose_refine.py)
+    "evaluate.refine": Key(str, "none", "after SCR + PnP, refine each query's pose: render (a view with depth made at "
+                           "the SCR pose, matched with XFeat, PnP-RANSAC again) or none; off until measured "
+                           "(docs/refine.md)", choices=("none", "render"), optional=True),
+    "evaluate.refine_reference": Key(str, "warp", "refinement's reference view: warp (the nearest mapping photos through "
+                                     "the Gaussian depth, the Gaussian render where no photo sees; the warp refiner's "
+                                     "default options) or gaussian (the Gaussian render alone)",
+                                     choices=("warp", "gaussian"), optional=True),
+    "evaluate.refine_passes": Key(int, 1, "refinement passes (each renders a new reference at the last accepted pose)",
+                                  min=1, max=3, optional=True),
+    "evaluate.refine_min_inliers": Key(int, 50, "a refined pose is accepted only with more PnP inliers than this",
+                                       min=4, optional=True),
+    "evaluate.refine_max_shift_m": Key(float, 0.1, "... and a camera centre at most this far from the SCR pose's (m)",
+                                       gt=0, optional=True),
+    "evaluate.refine_max_shift_deg": Key(float, 5.0, "... and a rotation at most this far from the SCR pose's (deg)",
+                                         gt=0, optional=True),
+    "evaluate.refine_threshold": Key(float, 3.0, "refinement's PnP-RANSAC inlier threshold (px at the working height)",
+                                     gt=0, optional=True),
+    "evaluate.refine_height": Key(int, 480, "refinement's working image height (px; the query's when smaller), "
+                                  "rounded down to a multiple of 32 as XFeat wants", min=32, optional=True),
+    "evaluate.refine_keypoints": Key(int, 4096, "XFeat keypoints per image (its detector's top k)", min=16,
+                                     optional=True),
+    "evaluate.refine_min_similarity": Key(float, 0.82, "mutual nearest-neighbour matches of XFeat descriptors need more "
+                                          "than this cosine similarity (XFeat's own matcher's default; 0 or less: no "
+                                          "floor)",
+                                          min=-1, max=1, optional=True),
     "job.python": Key(str, "", "Python interpreter of the background jobs (empty: $POI_PYTHON, a .venv beside the "
                       "add-on, else this one)"),
 }

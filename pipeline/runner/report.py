@@ -124,16 +124,42 @@ def current_comparisons(ws: Workspace, cfg: dict) -> dict[str, Path]:
     return out
 
 
-def read_poses(path: Path) -> list[dict]:
-    """``eval/poses.csv`` as rows with float errors and ``est``/``gt`` centres."""
+def read_poses(path: Path, before: bool = False) -> list[dict]:
+    """``eval/poses.csv`` as rows with float errors and ``est``/``gt`` centres; ``before``: the SCR
+    poses' errors and centres of a refined evaluation (its ``*_before`` columns)."""
     rows = []
+    b = "_before" if before else ""
+    e = "est_before_" if before else "est_"
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
-            rows.append({"name": r["name"], "translation_cm": float(r["translation_cm"]),
-                         "rotation_deg": float(r["rotation_deg"]),
-                         "est": np.array([float(r["est_x"]), float(r["est_y"]), float(r["est_z"])]),
+            rows.append({"name": r["name"], "translation_cm": float(r["translation_cm" + b]),
+                         "rotation_deg": float(r["rotation_deg" + b]),
+                         "est": np.array([float(r[e + "x"]), float(r[e + "y"]), float(r[e + "z"])]),
                          "gt": np.array([float(r["gt_x"]), float(r["gt_y"]), float(r["gt_z"])])})
     return rows
+
+
+def before_refinement(run: dict) -> dict | None:
+    """The run's SCR poses before test-time refinement as a run of their own (a table row and plot
+    curves), or None when the evaluation did not refine."""
+    refine = (run.get("summary") or {}).get("refine")
+    if not refine or not run.get("poses_path"):
+        return None
+    return {"label": run["label"].removesuffix(", refined") + ", before refinement", "summary": refine["before"],
+            "poses": read_poses(run["poses_path"], before=True)}
+
+
+def refinement_sentence(run: dict) -> str:
+    """What the refinement did, in one sentence (empty when the evaluation did not refine)."""
+    s = run.get("summary") or {}
+    r = s.get("refine")
+    if not r:
+        return ""
+    return (f"Test-time refinement (`evaluate.refine`) was accepted for {r['accepted']} of {r['frames']} queries: "
+            f"median {_fmt(s.get('median_translation_cm_before'))} -> {_fmt(s.get('median_translation_cm'))} cm, "
+            f"{_fmt(s.get('median_rotation_deg_before'))} -> {_fmt(s.get('median_rotation_deg'))}°; "
+            f"{r.get('worse_by_more_than_1cm', 0)} made worse by more than 1 cm; {_fmt(r.get('mean_seconds'))} s per "
+            f"query (at most {_fmt(r.get('max_seconds'))} s).")
 
 
 def localisation_table(summary: dict) -> list[str]:
@@ -152,6 +178,9 @@ def modes_table(runs: list[dict], with_mode: bool = True) -> list[str]:
     extra = with_mode and any(r.get("train") for r in runs)
     if extra:
         head += ["novel cells kept", "SCR training (s)"]
+    refined = any((r["summary"] or {}).get("refine") for r in runs)
+    if refined:
+        head += ["refined (accepted, s/query)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in runs:
         s = r["summary"]
@@ -162,6 +191,9 @@ def modes_table(runs: list[dict], with_mode: bool = True) -> list[str]:
             t = r.get("train") or {}
             kept = "-" if not t.get("novel_total") else f"{100 * float(t.get('poi_fraction') or 0):.1f} %"
             cells += [kept, _fmt(t.get("seconds"), 0)]
+        if refined:
+            f = s.get("refine")
+            cells += [f"{f['accepted']} of {f['frames']}, {_fmt(f.get('mean_seconds'))} s" if f else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -279,16 +311,23 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
     lines = ["# PoI report", "", f"Workspace: `{ws.root}`  ", f"Scene source: {cfg['scene']['source']} "
              f"{cfg['scene'].get('path') or ''}", "", "## Localisation of the query images", ""]
     runs = []
+    before = None
     if summary and (ws.eval_dir / "poses.csv").is_file():
-        runs.append({"label": _mode_label(cfg["scr"].get("mode")), "summary": summary, "train": train,
-                     "poses": read_poses(ws.eval_dir / "poses.csv")})
+        runs.append({"label": _mode_label(cfg["scr"].get("mode")) + (", refined" if summary.get("refine") else ""),
+                     "summary": summary, "train": train, "poses": read_poses(ws.eval_dir / "poses.csv"),
+                     "poses_path": ws.eval_dir / "poses.csv"})
+        before = before_refinement(runs[0])
         for mode, sub_root in current_comparisons(ws, cfg).items():
             sub = Workspace(sub_root)
-            runs.append({"label": _mode_label(mode), "summary": _read_json(sub.eval_dir / "summary.json"),
+            sub_summary = _read_json(sub.eval_dir / "summary.json")
+            runs.append({"label": _mode_label(mode) + (", refined" if sub_summary.get("refine") else ""),
+                         "summary": sub_summary,
                          "train": sub.stage_entry("train").get("summary", {}),
                          "poses": read_poses(sub.eval_dir / "poses.csv"), "workspace": sub_root})
     if runs:
-        lines += modes_table(runs)
+        lines += modes_table(runs[:1] + ([before] if before else []) + runs[1:])
+        if before:
+            lines += ["", refinement_sentence(runs[0])]
         for other in runs[1:]:
             lines += ["", comparison_sentence(runs[0], other)]
         if len(runs) > 1:
@@ -317,10 +356,12 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
             centres = np.array([v.centre for v in cap.views_of_kind("mapping")])
         except (OSError, ValueError, KeyError):
             pass
-        plot = comparison_plot(runs, ws.report_dir / "localisation.png", centres,
+        shown = runs[:1] + ([before] if before else []) + runs[1:]
+        plot = comparison_plot(shown, ws.report_dir / "localisation.png", centres,
                                title=" vs ".join(r["label"] for r in runs) if len(runs) > 1 else runs[0]["label"])
         pictures.append(("Localisation: error CDFs and estimated camera centres"
-                         + (" of both modes" if len(runs) > 1 else ""), plot))
+                         + (" of both modes" if len(runs) > 1 else "")
+                         + (", before and after refinement" if before else ""), plot))
     sheet = poi_contact_sheet(ws, ws.report_dir / "poi_masks.png")
     if sheet is not None:
         pictures.append(("Novel views as SCR trained on them (left; warp-refined where a refiner ran) and their PoI masks (right: rejected pixels in red)",
