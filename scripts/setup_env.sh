@@ -57,45 +57,30 @@ find_python313() {
   done
   return 1
 }
-if [ "${POI_SKIP_BPY52:-0}" != 1 ]; then
-  stamp52=.venv-bpy52/.bpy.version
-  if [ "$(cat "$stamp52" 2>/dev/null)" != "$BPY52_VERSION" ]; then
-    if PY313=$(find_python313); then
-      echo "[setup] creating .venv-bpy52 (only bpy==$BPY52_VERSION, Blender 5.2 LTS) with $PY313"
-      rm -rf .venv-bpy52
-      "$PY313" -m venv .venv-bpy52
-      if .venv-bpy52/bin/python -m pip install --quiet --disable-pip-version-check "bpy==$BPY52_VERSION" \
-           2> >(grep -v "^WARNING: Location" >&2) && .venv-bpy52/bin/python -c "import bpy"; then
-        echo "$BPY52_VERSION" > "$stamp52"
-      else
-        echo "[setup] bpy==$BPY52_VERSION did not install into .venv-bpy52 (see above): the Blender 5.2 tests will fail"
-      fi
-    else
-      echo "[setup] no Python 3.13 found (\$POI_PYTHON313, python3.13, pyenv prefix 3.13, ~/.pyenv/versions/3.13*):" \
-           "the Blender 5.2 tests will fail; install one (e.g. pyenv install 3.13) and rerun"
-    fi
+# make_bpy_venv DIR VERSION WHAT IF_MISSING: a clean Python 3.13 environment holding only bpy==VERSION
+# (remade when its stamp names another version); IF_MISSING: what a missing one means for the tests.
+make_bpy_venv() {
+  local dir=$1 version=$2 what=$3 if_missing=$4 py
+  [ "$(cat "$dir/.bpy.version" 2>/dev/null)" = "$version" ] && return 0
+  if ! py=$(find_python313); then
+    echo "[setup] no Python 3.13 found (\$POI_PYTHON313, python3.13, pyenv prefix 3.13, ~/.pyenv/versions/3.13*):" \
+         "$dir not made, $if_missing; install one (e.g. pyenv install 3.13) and rerun"
+    return 0
   fi
-fi
-# Optional: Blender 5.3 (native Gaussian splats) as a clean module environment, made like .venv-bpy52.
+  echo "[setup] creating $dir (only bpy==$version, $what) with $py"
+  rm -rf "$dir"
+  "$py" -m venv "$dir"
+  if "$dir/bin/python" -m pip install --quiet --disable-pip-version-check "bpy==$version" \
+       2> >(grep -v "^WARNING: Location" >&2) && "$dir/bin/python" -c "import bpy"; then
+    echo "$version" > "$dir/.bpy.version"
+  else
+    echo "[setup] bpy==$version did not install into $dir (see above): $if_missing"
+  fi
+}
+[ "${POI_SKIP_BPY52:-0}" = 1 ] || make_bpy_venv .venv-bpy52 "$BPY52_VERSION" "Blender 5.2 LTS" "the Blender 5.2 tests will fail"
+# Optional: Blender 5.3 (native Gaussian splats), ~1.1 GB.
 BPY53_VERSION=5.3.1
-if [ "${POI_SKIP_BPY53:-0}" != 1 ]; then
-  stamp53=.venv-bpy53/.bpy.version
-  if [ "$(cat "$stamp53" 2>/dev/null)" != "$BPY53_VERSION" ]; then
-    if PY313=$(find_python313); then
-      echo "[setup] creating .venv-bpy53 (only bpy==$BPY53_VERSION, Blender 5.3, ~1.1 GB) with $PY313"
-      rm -rf .venv-bpy53
-      "$PY313" -m venv .venv-bpy53
-      if .venv-bpy53/bin/python -m pip install --quiet --disable-pip-version-check "bpy==$BPY53_VERSION" \
-           2> >(grep -v "^WARNING: Location" >&2) && .venv-bpy53/bin/python -c "import bpy"; then
-        echo "$BPY53_VERSION" > "$stamp53"
-      else
-        echo "[setup] bpy==$BPY53_VERSION did not install into .venv-bpy53 (see above): the Blender 5.3 test will skip"
-      fi
-    else
-      echo "[setup] no Python 3.13 found: .venv-bpy53 not made (optional; the Blender 5.3 test will skip)"
-    fi
-  fi
-fi
+[ "${POI_SKIP_BPY53:-0}" = 1 ] || make_bpy_venv .venv-bpy53 "$BPY53_VERSION" "Blender 5.3" "the Blender 5.3 test will skip"
 if ! command -v blender >/dev/null 2>&1 || ! command -v Xvfb >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && [ "${POI_SKIP_APT:-0}" != 1 ]; then
     echo "[setup] installing Debian's blender package (for blender -b -P) and Xvfb (the real-window test)"

@@ -131,6 +131,25 @@ class _PoIJobPackageBlocker:
 sys.meta_path.insert(0, _PoIJobPackageBlocker())
 """
 
+# Script lines: the case's camera as the scene camera at (0, 3, 0) looking along -Y; RESULT gets its R, t.
+PREVIEW_CAMERA = r"""
+c = case["camera"]
+p = camera_mod.blender_params_from_pinhole(camera_mod.PinholeCamera(c[0], c[1], c[2], c[3], c[4], c[5]))
+data = bpy.data.cameras.new("preview cam")
+data.lens, data.sensor_width, data.sensor_fit, data.shift_x, data.shift_y = (
+    p.lens, p.sensor_width, p.sensor_fit, p.shift_x, p.shift_y)
+cam = bpy.data.objects.new("preview cam", data)
+scene.collection.objects.link(cam)
+cam.location, cam.rotation_euler = (0.0, 3.0, 0.0), (math.pi / 2, 0.0, math.pi)  # looking along -Y
+r = scene.render
+r.resolution_x, r.resolution_y, r.resolution_percentage = p.resolution_x, p.resolution_y, 100
+r.pixel_aspect_x, r.pixel_aspect_y = p.pixel_aspect_x, p.pixel_aspect_y
+scene.camera = cam
+bpy.context.view_layer.update()
+_, R, t = bg_mod.camera_from_blender(cam, scene)
+RESULT["R"], RESULT["t"] = R.tolist(), t.tolist()
+"""
+
 # A body for :func:`run_addon_script` (argv[1]: the JSON of :func:`gaussian_preview_case`): imports
 # the .ply with the add-on's operator, adds a camera looking along -Y (its R holds entries like
 # -4.4e-08 and -8.7e-08), runs Preview Through Camera with the job Python, saves the preview Image's
@@ -159,22 +178,7 @@ RESULT["splat_display"] = [bg_mod.display_state(gobj), display_instances()]
 gobj.poi_gaussian_splats, gobj.poi_gaussian_size = False, 2.0  # the Gaussians panel's fields
 RESULT["point_display"] = [bg_mod.display_state(gobj), display_instances()]
 gobj.poi_gaussian_splats, gobj.poi_gaussian_size = True, 1.0
-c = case["camera"]
-p = camera_mod.blender_params_from_pinhole(camera_mod.PinholeCamera(c[0], c[1], c[2], c[3], c[4], c[5]))
-data = bpy.data.cameras.new("preview cam")
-data.lens, data.sensor_width, data.sensor_fit, data.shift_x, data.shift_y = (
-    p.lens, p.sensor_width, p.sensor_fit, p.shift_x, p.shift_y)
-cam = bpy.data.objects.new("preview cam", data)
-scene.collection.objects.link(cam)
-cam.location, cam.rotation_euler = (0.0, 3.0, 0.0), (math.pi / 2, 0.0, math.pi)  # looking along -Y
-r = scene.render
-r.resolution_x, r.resolution_y, r.resolution_percentage = p.resolution_x, p.resolution_y, 100
-r.pixel_aspect_x, r.pixel_aspect_y = p.pixel_aspect_x, p.pixel_aspect_y
-scene.camera = cam
-bpy.context.view_layer.update()
-_, R, t = bg_mod.camera_from_blender(cam, scene)
-RESULT["R"], RESULT["t"] = R.tolist(), t.tolist()
-RESULT["preview"] = sorted(bpy.ops.poi.preview_gaussians())
+""" + PREVIEW_CAMERA + r"""RESULT["preview"] = sorted(bpy.ops.poi.preview_gaussians())
 img = bpy.data.images[bg_mod.PREVIEW_IMAGE_NAME]
 px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
 img.pixels.foreach_get(px)

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from addon_helpers import ROOT, gaussian_preview_case, psnr, run_addon_script
+from addon_helpers import PREVIEW_CAMERA, ROOT, gaussian_preview_case, psnr, run_addon_script
 
 BPY53_PYTHON = ROOT / ".venv-bpy53" / "bin" / "python"
 EEVEE_SAMPLES = 64
@@ -58,22 +58,7 @@ RESULT["points_size2"] = [bg_mod.display_state(gobj), evaluated()]
 gobj.poi_gaussian_splats, gobj.poi_gaussian_size = True, 1.0
 RESULT["splats_again"] = [bg_mod.display_state(gobj), evaluated()["scale"][:3]]  # three splats
 
-c = case["camera"]
-p = camera_mod.blender_params_from_pinhole(camera_mod.PinholeCamera(c[0], c[1], c[2], c[3], c[4], c[5]))
-data = bpy.data.cameras.new("native cam")
-data.lens, data.sensor_width, data.sensor_fit, data.shift_x, data.shift_y = (
-    p.lens, p.sensor_width, p.sensor_fit, p.shift_x, p.shift_y)
-cam = bpy.data.objects.new("native cam", data)
-scene.collection.objects.link(cam)
-cam.location, cam.rotation_euler = (0.0, 3.0, 0.0), (math.pi / 2, 0.0, math.pi)  # looking along -Y
-r = scene.render
-r.resolution_x, r.resolution_y, r.resolution_percentage = p.resolution_x, p.resolution_y, 100
-r.pixel_aspect_x, r.pixel_aspect_y = p.pixel_aspect_x, p.pixel_aspect_y
-scene.camera = cam
-bpy.context.view_layer.update()
-_, R, t = bg_mod.camera_from_blender(cam, scene)
-RESULT["R"], RESULT["t"] = R.tolist(), t.tolist()
-# EEVEE, black transparent film, no view transform: the EXR holds scene-linear premultiplied RGBA
+""" + PREVIEW_CAMERA + r"""# EEVEE, black transparent film, no view transform: the EXR holds scene-linear premultiplied RGBA
 r.engine = "BLENDER_EEVEE"
 scene.eevee.taa_render_samples = case["samples"]
 r.film_transparent = True

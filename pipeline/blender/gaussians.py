@@ -44,7 +44,7 @@ from ..core.errors import InputError, StageError
 from ..gaussians.model import GaussianArrays, read_ply_arrays, sh_coeffs_for_degree, write_ply_arrays
 from .splat_display import (ALPHA_ATTRIBUTE, COLOR_ATTRIBUTE, DISPLAY_MODIFIER, ROTATION_ATTRIBUTE,  # noqa: F401
                             SCALE_ATTRIBUTE, SPLAT_SIGMAS, display_attributes, quats_to_euler_xyz)
-from .splat_display import new_socket as _new_socket, splat_material as _splat_material
+from .splat_display import new_display_group, splat_material as _splat_material
 
 GAUSSIAN_TAG = "poi_gaussians"  # custom property marking a Gaussian object (value: SH degree)
 PREVIEW_IMAGE_NAME = "PoI Gaussian preview"
@@ -121,22 +121,14 @@ def import_gaussians(path, name: str | None = None, collection=None, *, splats: 
 def _add_splat_display(obj, point_radius: float) -> None:
     """Geometry Nodes: splats (ico sphere instances scaled by ``poi_scale`` x Size x 2 sigma,
     rotated by ``poi_rotation``) where "Splats" is on, else points of ``point_radius`` x Size."""
-    import bpy
 
     try:
         splat_mat = _splat_material(f"{obj.name} splats", instanced=True)
         point_mat = _splat_material(f"{obj.name} points", instanced=False)
         obj.data.materials.append(point_mat)
-        ng = bpy.data.node_groups.new(f"{obj.name} display", "GeometryNodeTree")
-        _new_socket(ng, "Geometry", "INPUT", "NodeSocketGeometry")
-        _new_socket(ng, "Splats", "INPUT", "NodeSocketBool", True,
-                    description="Show each Gaussian as a splat (its colour, opacity, size and orientation); "
-                                "off: one point per Gaussian, light enough for large models")
-        _new_socket(ng, "Size", "INPUT", "NodeSocketFloat", 1.0, 0.01, 100.0,
-                    description="Scale factor on every splat's (or point's) size; 1 is the Gaussians' own size")
-        _new_socket(ng, "Geometry", "OUTPUT", "NodeSocketGeometry")
-        nodes, link = ng.nodes, ng.links.new
-        gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+        ng, nodes, link, gin, gout = new_display_group(
+            obj, "Show each Gaussian as a splat (its colour, opacity, size and orientation); off: one point per "
+                 "Gaussian, light enough for large models")
         geo, splats, size = gin.outputs[0], gin.outputs[1], gin.outputs[2]
 
         def named(name, data_type):

@@ -127,22 +127,14 @@ def missing_attributes(cloud, degree: int) -> list[str]:
 def add_native_display(obj, point_radius: float) -> None:
     """Geometry Nodes: "Splats" on: ``scale`` x Size, the splat type kept; off: the type set to
     points of ``radius`` = ``point_radius`` x Size with the DC colour's emission material."""
-    import bpy
 
-    from .splat_display import DISPLAY_MODIFIER, new_socket as _new_socket, splat_material as _splat_material
+    from .splat_display import DISPLAY_MODIFIER, new_display_group, splat_material as _splat_material
 
     try:
         point_mat = _splat_material(f"{obj.name} points", instanced=False)
-        ng = bpy.data.node_groups.new(f"{obj.name} display", "GeometryNodeTree")
-        _new_socket(ng, "Geometry", "INPUT", "NodeSocketGeometry")
-        _new_socket(ng, "Splats", "INPUT", "NodeSocketBool", True,
-                    description="Show the Gaussians as Blender's native splats (colour with view-dependent SH, "
-                                "opacity, size, orientation); off: one point per Gaussian in its DC colour")
-        _new_socket(ng, "Size", "INPUT", "NodeSocketFloat", 1.0, 0.01, 100.0,
-                    description="Scale factor on every splat's (or point's) size; 1 is the Gaussians' own size")
-        _new_socket(ng, "Geometry", "OUTPUT", "NodeSocketGeometry")
-        nodes, link = ng.nodes, ng.links.new
-        gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+        ng, nodes, link, gin, gout = new_display_group(
+            obj, "Show the Gaussians as Blender's native splats (colour with view-dependent SH, opacity, size, "
+                 "orientation); off: one point per Gaussian in its DC colour")
         geo, splats, size = gin.outputs[0], gin.outputs[1], gin.outputs[2]
 
         # splats: scale *= Size (Store Named Attribute keeps the cloud's type)

@@ -118,3 +118,18 @@ def splat_material(name: str, instanced: bool):
     mat.use_backface_culling = True  # one layer per splat: the front half of the ellipsoid
     mat.diffuse_color = (0.8, 0.8, 0.8, 1.0)
     return mat
+
+
+def new_display_group(obj, splats_description: str):
+    """The display modifier's node group with its interface (Geometry, "Splats", "Size" in; Geometry
+    out): ``(group, nodes, link, group input, group output)``."""
+    import bpy
+
+    ng = bpy.data.node_groups.new(f"{obj.name} display", "GeometryNodeTree")
+    new_socket(ng, "Geometry", "INPUT", "NodeSocketGeometry")
+    new_socket(ng, "Splats", "INPUT", "NodeSocketBool", True, description=splats_description)
+    new_socket(ng, "Size", "INPUT", "NodeSocketFloat", 1.0, 0.01, 100.0,
+               description="Scale factor on every splat's (or point's) size; 1 is the Gaussians' own size")
+    new_socket(ng, "Geometry", "OUTPUT", "NodeSocketGeometry")
+    return ng, ng.nodes, ng.links.new, ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+
