@@ -1,4 +1,4 @@
-"""The artist's path through the add-on's operators (issue 18), each in a fresh bpy-module process
+"""The artist's path through the add-on's operators, each in a fresh bpy-module process
 with the extension enabled: Train right after a plain import (the import records the photo folder;
 the Refine choice reaches the job), Clear keeps a valid scene camera, Open Workspace, the import
 options in the file browser, Open in Compositor, the panels' order and reasons, and the OpenEXR
@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from addon_helpers import ROOT, make_small_workspace, run_addon_script
+
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
 
 pytest.importorskip("bpy")
 

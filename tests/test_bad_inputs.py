@@ -1,4 +1,4 @@
-"""Bad input files give an InputError that names the file and the problem (issue 15).
+"""Bad input files give an InputError that names the file and the problem.
 
 Every bad file is built for real in tmp_path with the project's own writers (EXR, COLMAP, PLY,
 torch head, capture JSON) and then damaged the way a user's file would be; the readers are the
@@ -281,7 +281,7 @@ def test_truncated_capture_json(tmp_path, name):
         read_capture_json(path)
 
 
-# ---------------------------------------------------------------- issue 55: images, poses, PLY, disk
+# ---------------------------------------------------------------- images, poses, PLY, disk
 
 
 def _seven_scenes_copy(redkitchen, folder, n=4):

@@ -23,7 +23,7 @@ from pipeline.core.errors import InputError  # noqa: E402
 from test_colmap_io import STANDARD, make_model  # noqa: E402
 
 # Blender keeps object matrices and lens/shift in float32: the bound reached on maupertuis
-# (points ~13 m away, f = 1847 px) is about 1e-3 px; the issue allows 0.005 px.
+# (points ~13 m away, f = 1847 px) is about 1e-3 px; the tolerance is 0.005 px.
 TOL_PX = 0.005
 
 

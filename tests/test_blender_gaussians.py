@@ -15,6 +15,8 @@ from pipeline.core.errors import InputError, StageError
 from pipeline.gaussians.render import render
 from pipeline.gaussians.model import GaussianArrays, read_ply, sh_dc_to_rgb, write_ply_arrays
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -20,6 +20,8 @@ import pytest
 
 from addon_helpers import ROOT, make_small_workspace
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 # What both window scripts define: a log line the test reads, and the window's 3D view.
 WINDOW_HELPERS = r"""
 

@@ -1,4 +1,4 @@
-"""A damaged output is never taken for current (issue 55): a novel view's EXR cut short or with
+"""A damaged output is never taken for current: a novel view's EXR cut short or with
 its Beauty layer gone (header and render key kept) is reported by ``status``, re-rendered by
 ``render`` (with or without --force), and training then runs; a cut feature buffer or checkpoint
 of the same key is named, set aside and made afresh instead of failing every run.
@@ -13,6 +13,8 @@ import pytest
 
 from cli_helpers import ONE_THREAD_ENV, PY, ROOT, run_cli, tiny_redkitchen_toml
 from pipeline.io import exr as exr_io
+
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
 
 ENV = ONE_THREAD_ENV
 _cli = run_cli

@@ -19,6 +19,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

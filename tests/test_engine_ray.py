@@ -38,8 +38,9 @@ from pipeline.runner.ablation import comparable  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "pipeline" / "run.py"
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None or not RAY.is_file(),
-                                reason="ray is not installed (bash scripts/setup_env.sh installs requirements-ray.txt)")
+pytestmark = [pytest.mark.skipif(importlib.util.find_spec("ray") is None or not RAY.is_file(),
+                                 reason="ray is not installed (bash scripts/setup_env.sh installs requirements-ray.txt)"),
+              pytest.mark.slow]  # end to end: left out of `scripts/test.sh --quick`
 
 
 def tiny_config(redkitchen: Path, model: Path | None = None) -> dict:
@@ -82,7 +83,7 @@ def run_cli(*args, env=None, timeout=1500, **kw):
 def scenes(share, redkitchen) -> Path:
     """A two-scene batch file whose scenes import one Gaussian model (trained here once): 3DGS
     training is the one stage whose last digits may differ between two runs of the same settings
-    on a loaded machine (README), so the engines are compared on the same model."""
+    on a loaded machine (docs/results.md), so the engines are compared on the same model."""
     model_ws = share / "model"
     cfg = share / "train_model.json"
     cfg.write_text(json.dumps(tiny_config(redkitchen)))

@@ -235,7 +235,7 @@ print('INSPECT', bpy.ops.poi.inspect_exr())
     proc = subprocess.run([blender, "-b", "--factory-startup", "--python-expr", script],
                           capture_output=True, text=True, timeout=180, env=env)
     out = proc.stdout + proc.stderr
-    # the older compositor API (scene.node_tree, Composite node; the group built in code: issue 18)
+    # the older compositor API (scene.node_tree, Composite node; the group built in code)
     assert "OPENED {'FINISHED'}" in proc.stdout, out
     assert ("NODES ['CompositorNodeComposite', 'CompositorNodeGroup', 'CompositorNodeImage', "
             "'CompositorNodeViewer']") in proc.stdout, out

@@ -35,6 +35,8 @@ from importlib.util import find_spec
 zip_path, model, ws, out = sys.argv[1:5]
 res = {"importable": sorted(m for m in JOB_PACKAGES if find_spec(m) is not None)}
 import bpy, addon_utils
+
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
 res["version"] = list(bpy.app.version[:2])
 res["python"] = list(sys.version_info[:2])
 res["install"] = sorted(bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",

@@ -13,6 +13,8 @@ import pytest
 
 from addon_helpers import GAUSSIAN_PREVIEW_BODY, ROOT, check_gaussian_preview, gaussian_preview_case, run_addon_script
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 BPY52_PYTHON = ROOT / ".venv-bpy52" / "bin" / "python"
 
 

@@ -320,6 +320,7 @@ def _images(capture, views):
     return {v.name: load_rgb(capture.image_path(v)) for v in views}
 
 
+@pytest.mark.slow
 def test_training_reaches_heldout_psnr_and_learns_exposure_changes(tiny_room, tmp_path):
     """Held-out (query) PSNR of a short CPU run, with half of the training photos 40 % darker.
 
@@ -383,6 +384,7 @@ class _StoppingReporter:
         return self.stop_at is not None and bool(self.steps) and self.steps[-1][0] >= self.stop_at
 
 
+@pytest.mark.slow
 def test_run_job_cancel_saves_checkpoint_and_resume_matches_an_uninterrupted_run(tiny_room, tmp_path):
     from pipeline.gaussians.model import read_ply
     from pipeline.core.capture import write_capture_json
@@ -423,6 +425,7 @@ def test_run_job_cancel_saves_checkpoint_and_resume_matches_an_uninterrupted_run
         gt.load_checkpoint(tmp_path / "c.pt")
 
 
+@pytest.mark.slow
 def test_depth_supervision_improves_heldout_depth(tiny_room, tmp_path):
     """With the demo room's exact depth maps as targets, held-out rendered depth is closer to the
     truth than without (same run otherwise); ``registered_depths`` finds the maps and names a bad

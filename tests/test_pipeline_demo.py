@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "pipeline" / "run.py"
 STAGES = ["capture", "gaussians", "sample", "render", "train", "evaluate", "report"]

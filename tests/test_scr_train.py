@@ -179,6 +179,7 @@ def test_decay_from_the_gate_reaches_training(tiny_scene):
         assert torch.equal(v, b.head.state_dict()[k]), k
 
 
+@pytest.mark.slow
 def test_base_fork_at_the_gate_equals_a_base_run_from_the_start(tiny_scene, tmp_path):
     """BaseFork: a poi run that holds its novel pixels trains as base mode up to its gate, so the
     state it hands over there is base's own: base resumes from it (its key's checkpoint) and ends
@@ -320,6 +321,7 @@ def test_distributed_two_cpu_processes_match_single_process(tiny_scene, tmp_path
     assert (a - results["single"].mean).abs().max() > 0.01  # the heads did train away from the mean
 
 
+@pytest.mark.slow
 def test_depth_term_teaches_the_depth_that_reprojection_leaves_open(tiny_scene):
     """scr.depth_weight on a capture with registered depth (here the synthetic room's exact depth):
     the head's mapping predictions end up much nearer their depth points than with ACE's loss

@@ -273,6 +273,7 @@ def _render_summary(ws):
     return json.loads((ws / "manifest.json").read_text())["stages"]["render"]["summary"]
 
 
+@pytest.mark.slow
 def test_status_says_which_stages_are_current_and_why_the_others_are_not(rk_ws):
     ws, _ = rk_ws
     proc = _cli("status", "-w", str(ws))
@@ -287,6 +288,7 @@ def test_status_says_which_stages_are_current_and_why_the_others_are_not(rk_ws):
     assert lines["render"].endswith("to run: its settings changed (render)") and lines["sample"].endswith("current")
 
 
+@pytest.mark.slow
 def test_currency_is_judged_without_the_openexr_module(rk_ws):
     """Blender's process decides whether stages are current but must never load the pip OpenEXR
     module (it crashes Blender): the whole check runs here with OpenEXR blocked."""
@@ -302,6 +304,7 @@ def test_currency_is_judged_without_the_openexr_module(rk_ws):
     assert status["render"] is None and status["capture"] is None
 
 
+@pytest.mark.slow
 def test_rerender_follows_the_views_and_the_model_and_nothing_else(rk_ws):
     ws, conf = rk_ws
     views, poses = _views(ws), _exr_poses(ws)
@@ -334,6 +337,7 @@ def test_rerender_follows_the_views_and_the_model_and_nothing_else(rk_ws):
     assert {"rendered": 3, "kept": 0, "removed": 0}.items() <= _render_summary(ws).items()
 
 
+@pytest.mark.slow
 def test_evaluate_is_refused_after_a_killed_training_and_works_after_the_resume(rk_ws):
     ws, _ = rk_ws
     launcher = subprocess.Popen([PY, str(RUN), "train", "-w", str(ws)], cwd=ROOT, stdout=subprocess.DEVNULL,

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "benchmarks" / "strecha_entry.toml"
 SMALL = ["--set", "gaussians.iterations=150", "--set", "gaussians.max_side=160", "--set", "novel.count=4",

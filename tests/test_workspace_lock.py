@@ -1,4 +1,4 @@
-"""One lock per workspace (pipeline.runner.workspace.WorkspaceLock, issue 55): two real run.py
+"""One lock per workspace (pipeline.runner.workspace.WorkspaceLock): two real run.py
 commands on one workspace never run two workers in one jobs/<stage> folder. A second command
 that asks for the same attaches to the first and waits for it; any other is refused with one
 line naming the holder and its pid; the lock of a killed holder is taken over.
@@ -64,6 +64,7 @@ def _one_line_refusal(proc, ws):
     return lines[0]
 
 
+@pytest.mark.slow
 def test_two_commands_of_other_settings_started_together_one_runs_the_other_is_refused(ws):
     ws, conf = ws
     common = ("gaussians", "-w", str(ws), "-c", str(conf))
@@ -84,6 +85,7 @@ def test_two_commands_of_other_settings_started_together_one_runs_the_other_is_r
     assert json.loads((ws / "config.json").read_text())["gaussians"]["iterations"] == iterations
 
 
+@pytest.mark.slow
 def test_a_command_asking_for_the_same_attaches_and_the_model_is_written_once(ws):
     ws, conf = ws
     common = ("gaussians", "-w", str(ws), "-c", str(conf), "--set", "gaussians.iterations=30")
