@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Benchmark of what a new user runs first: `bash scripts/demo.sh` on a fresh clone, set-up included
-# (issue 17's goal: under 12 minutes on 2 cores). Not a test: it prints figures.
+# (the goal: under 12 minutes on 2 cores). Not a test: it prints figures.
 # Usage: bash benchmarks/bench_demo.sh [commit, default HEAD] [folder for the clone, default a temp dir]
 # Prints the wall time of the whole command, of the set-up alone, each stage's time (from the
 # workspace's manifest) and the report's table. Run it on an idle machine and say which.

@@ -1,5 +1,5 @@
 """Preview Through Camera and the splat display on a demo workspace's Gaussians, through one capture
-camera, in the Blenders an artist has (issue 54's figures, docs/gaussians.md):
+camera, in the Blenders an artist has (the figures in docs/gaussians.md):
 
 * the clean bpy 5.2 module (``.venv-bpy52``, only bpy): the built zip installed into a fresh user
   folder, Open Workspace, Preview Through Camera; PSNR against ``pipeline.gaussians.render`` (the

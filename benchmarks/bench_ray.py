@@ -4,7 +4,7 @@ stopped here: ``tests/ray_cluster.py``), and whether both give the same table.
 
 The upstream stages (capture, 3DGS, novel cameras, renders) run once, in the local workspace
 (timed apart); the Ray workspace is a copy of them (3DGS training is not bitwise reproducible under
-load: README), so both engines run the same mode x seed runs on the same views. Prints the figures
+load: docs/results.md), so both engines run the same mode x seed runs on the same views. Prints the figures
 and writes them, with both ablation.json tables, to ``--out``. Figures, never assertions::
 
     .venv/bin/python benchmarks/bench_ray.py -c benchmarks/redkitchen.toml \\

@@ -6,7 +6,7 @@ The scene is a slanted, textured wall 2-4 m in front of the novel camera; the K 
 around it (10-20 cm away, a few degrees turned), so nearly every pixel is warped from every
 reference (the worst case for the per-reference work). Reference depths are exact, so the
 visibility test passes almost everywhere. Prints the time per view (median of the repeats) and
-the fraction of warped pixels. Target (issue 16): well under 0.5 s per view at 640x480, K = 4 on
+the fraction of warped pixels. Target: well under 0.5 s per view at 640x480, K = 4 on
 2 cores.
 """
 from __future__ import annotations
