@@ -67,7 +67,8 @@ def from_csv(ws_root: Path) -> tuple[list, dict]:
                           [r["seconds"] for r in rows], [r["accepted"] for r in rows])
 
 
-def rerun(ws_root: Path, overrides: list[str], limit: int | None, threads: int) -> tuple[list, dict, dict]:
+def rerun(ws_root: Path, overrides: list[str], limit: int | None, threads: int,
+          head_path: Path | None = None) -> tuple[list, dict, dict]:
     import torch
 
     from pipeline.core.config import build_config
@@ -88,7 +89,7 @@ def rerun(ws_root: Path, overrides: list[str], limit: int | None, threads: int) 
     torch.set_num_threads(max(1, threads))
     capture = load_capture(ws)
     sc = SCRConfig.from_dict(scr_config(cfg, capture))
-    head = load_head(ws.scr_dir / "head.pt")
+    head = load_head(head_path or ws.scr_dir / "head.pt")
     encoder = load_encoder(sc.encoder, sc.encoder_weights)
     t0 = time.perf_counter()
     refine = pose_refiner(ws, cfg, capture, sc)
@@ -121,6 +122,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a config override, e.g. evaluate.refine_passes=2 (repeatable)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    ap.add_argument("--head", type=Path, default=None,
+                    help="another trained head of this workspace's capture (an ablation run's "
+                         "ablation/<mode>_s<seed>/scr/head.pt; default: scr/head.pt)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument("--from-csv", action="store_true", help="print eval/poses.csv of a refined evaluation only")
     ap.add_argument("--out", type=Path, help="write rows, summary and settings as JSON")
@@ -129,10 +133,11 @@ def main(argv=None) -> int:
         rows, summary = from_csv(a.workspace)
         settings = None
     else:
-        rows, summary, settings = rerun(a.workspace, a.set, a.limit, a.threads)
+        rows, summary, settings = rerun(a.workspace, a.set, a.limit, a.threads, a.head)
     _print(rows, summary)
     if a.out:
-        a.out.write_text(json.dumps({"workspace": str(a.workspace), "settings": settings, "summary": summary,
+        a.out.write_text(json.dumps({"workspace": str(a.workspace), "head": str(a.head or ""), "settings": settings,
+                                     "summary": summary,
                                      "rows": rows}, indent=1, default=float))
         print(f"wrote {a.out}")
     return 0
