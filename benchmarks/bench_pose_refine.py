@@ -107,7 +107,9 @@ def rerun(ws_root: Path, overrides: list[str], limit: int | None, threads: int,
                      "deg_after": after[1], "inliers": meta.inliers, "seconds": meta.seconds, "reason": meta.reason,
                      "accepted": meta.accepted, "scr_seconds": est.seconds, "passes": meta.passes,
                      "tries": [{k: v for k, v in tr.items() if k not in ("R", "t")} for tr in meta.tries]})
-        print(f"  {q.name}: {before[0]:.2f} -> {after[0]:.2f} cm, {meta.seconds:.2f} s ({meta.reason})", flush=True)
+        shifts = ", ".join(f"shift {tr.get('shift_m', float('nan')):.3f} m / {tr.get('shift_deg', float('nan')):.2f} deg at "
+                           f"depth {tr.get('median_depth', float('nan')):.2f}" for tr in meta.tries)
+        print(f"  {q.name}: {before[0]:.2f} -> {after[0]:.2f} cm, {meta.seconds:.2f} s ({meta.reason}; {shifts})", flush=True)
     settings = {k: v for k, v in cfg["evaluate"].items()}
     summary = _summary([(r["cm_before"], r["deg_before"]) for r in rows],
                        [(r["cm_after"], r["deg_after"]) for r in rows],

@@ -215,7 +215,7 @@ def test_the_warp_of_photos_through_the_gaussian_depth_is_the_reference(room, ma
 def test_too_few_inliers_or_too_far_keeps_the_scr_pose_with_the_reason(room, matcher, scene):
     R, t, query, (R1, t1) = scene
     cases = [(dict(min_inliers=100_000), "too few inliers"),
-             (dict(max_shift_m=0.005), "too far from the SCR pose (0.0"),  # it moves ~5 cm
+             (dict(max_shift=0.005), "too far from the SCR pose (0.0"),  # it moves ~5 cm at ~1-2 m
              (dict(max_shift_deg=0.1), "deg > 0.1 deg")]  # and ~1.5 deg
     for options, reason in cases:
         (Ra, ta), meta = refine_pose(query, CAM, (R1, t1), room.reference, RefineSettings(**options, **SMALL), matcher)

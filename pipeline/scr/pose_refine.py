@@ -17,7 +17,8 @@ again; repeat for ``passes`` at the last accepted pose.
   ``depth_tolerance`` (an object edge, where the depth belongs to either side). Camera point
   ``((x + 0.5 - cx) / fx * d, (y + 0.5 - cy) / fy * d, d)``, world point ``R^T (Xc - t)``.
 * Solve: :func:`pipeline.scr.localize.solve_pnp` (the evaluate stage's solver, ``evaluate.ransac``).
-* Accept: more inliers than ``min_inliers`` and a camera centre within ``max_shift_m`` and a rotation
+* Accept: more inliers than ``min_inliers`` and a camera centre within ``max_shift`` times the matched
+  surface's median depth (the reference view's depth at the lifted keypoints: a scale-free bound) and a rotation
   within ``max_shift_deg`` of the SCR pose (always the SCR pose, not the previous pass). A rejected
   pass ends the refinement; the pose is the last accepted one, else the SCR pose, with the reason.
 
@@ -41,7 +42,7 @@ XFEAT_MULTIPLE = 32  # XFeat resizes images to multiples of 32: the working size
 
 # RefineSettings field -> config key
 _KEYS = {"reference": "evaluate.refine_reference", "passes": "evaluate.refine_passes",
-         "min_inliers": "evaluate.refine_min_inliers", "max_shift_m": "evaluate.refine_max_shift_m",
+         "min_inliers": "evaluate.refine_min_inliers", "max_shift": "evaluate.refine_max_shift",
          "max_shift_deg": "evaluate.refine_max_shift_deg", "threshold": "evaluate.refine_threshold",
          "height": "evaluate.refine_height", "keypoints": "evaluate.refine_keypoints",
          "min_similarity": "evaluate.refine_min_similarity", "solver": "evaluate.ransac"}
@@ -55,7 +56,7 @@ class RefineSettings:
     reference: str = SCHEMA[_KEYS["reference"]].default
     passes: int = SCHEMA[_KEYS["passes"]].default
     min_inliers: int = SCHEMA[_KEYS["min_inliers"]].default
-    max_shift_m: float = SCHEMA[_KEYS["max_shift_m"]].default
+    max_shift: float = SCHEMA[_KEYS["max_shift"]].default
     max_shift_deg: float = SCHEMA[_KEYS["max_shift_deg"]].default
     threshold: float = SCHEMA[_KEYS["threshold"]].default
     height: int = SCHEMA[_KEYS["height"]].default
@@ -354,6 +355,9 @@ def _one_pass(query, cam, R, t, R0, t0, reference_fn, matcher, settings, tol, zm
     points, kept = lift_keypoints(refeat["keypoints"][ir], depth, cam, R, t, zmin, tol)
     pixels = query["keypoints"][iq][kept] + 0.5  # pixel indices -> COLMAP pixel coordinates
     tried["lifted"] = int(kept.sum())
+    if len(points):  # how far the matched surface is: the scale a shift is judged against
+        zc = (points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3))[:, 2]
+        tried["median_depth"] = float(np.median(zc))
     if len(points) < 4:
         return f"only {len(points)} matches have a depth (PnP needs 4)", tried
     ok, R_new, t_new, mask = solve_pnp(pixels, points, cam, settings.solver, settings.threshold)
@@ -364,8 +368,10 @@ def _one_pass(query, cam, R, t, R0, t0, reference_fn, matcher, settings, tol, zm
         return f"too few inliers ({tried['inliers']} <= {settings.min_inliers})", tried
     dm, ddeg = pose_shift(R_new, t_new, R0, t0)
     tried["shift_m"], tried["shift_deg"] = dm, ddeg
-    if dm > settings.max_shift_m:
-        return f"too far from the SCR pose ({dm:.3f} m > {settings.max_shift_m:g} m)", tried
+    bound = settings.max_shift * tried["median_depth"]
+    if dm > bound:
+        return (f"too far from the SCR pose ({dm:.3f} m > {settings.max_shift:g} x the median depth "
+                f"{tried['median_depth']:.2f} m)"), tried
     if ddeg > settings.max_shift_deg:
         return f"too far from the SCR pose ({ddeg:.2f} deg > {settings.max_shift_deg:g} deg)", tried
     tried["R"], tried["t"] = np.asarray(R_new, np.float64), np.asarray(t_new, np.float64).reshape(3)
