@@ -9,8 +9,9 @@
 #     and what bpy itself requires, where the extension tests install the built zip
 #     (tests/test_extension_clean_env.py). Python 3.13 is found as $POI_PYTHON313, python3.13 on PATH,
 #     `pyenv prefix 3.13` or ~/.pyenv/versions/3.13*; POI_SKIP_BPY52=1 skips it (those tests then fail).
-#   - .venv-bpy53 (optional, ~1.1 GB): the same with the bpy 5.3 module, whose native Gaussian splats
-#     tests/test_gaussian_native_bpy53.py checks (it skips without it); POI_SKIP_BPY53=1 skips it.
+#   - .venv-bpy53 (~1.1 GB, made by default where Python 3.13 is found): the same with the bpy 5.3 module,
+#     whose native Gaussian splats tests/test_gaussian_native_bpy53.py checks (it skips without it);
+#     POI_SKIP_BPY53=1 skips it.
 # Usage: bash scripts/setup_env.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."

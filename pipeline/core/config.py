@@ -94,7 +94,8 @@ SCHEMA: dict[str, Key] = {
     "gaussians.max_side": Key(int, 160, "training images are scaled down so their longest side is at most this (px; "
                               "0: native size; the CPU budget). Formerly gaussians.image_width", min=0),
     "gaussians.sh_degree": Key(int, 1, "spherical-harmonics degree of the colours", min=0, max=3),
-    "gaussians.max_gaussians": Key(int, 40000, "cap on the number of Gaussians densification may reach", min=1),
+    "gaussians.max_gaussians": Key(int, 40000, "cap on the number of Gaussians densification may reach (0: no cap)",
+                                   min=0),
     "gaussians.backend": Key(str, "auto", "rasteriser: gsplat (CUDA) or the CPU renderer; auto: gsplat when CUDA and "
                              "gsplat are available", choices=("auto", "cpu", "gsplat")),
     "gaussians.seed": Key(int, 0, "random seed of the training", min=0),

@@ -42,7 +42,9 @@ def pose_refiner(ws, cfg: dict, capture, sc=None):
     references = None
     mapping = capture.views_of_kind("mapping")
     if settings.reference == "warp" and mapping:
-        depths = ReferenceDepths(ws, capture, model, ws.stage_entry("gaussians").get("output_key"), "cpu")
+        depths = ReferenceDepths(ws, capture, model, ws.stage_entry("gaussians").get("output_key"), "cpu",
+                                 int(cfg["render"].get("reference_depth_scale") or 1),  # the render stage's cache
+                                 keep=4 * PHOTO_CACHE)
         photos: dict = {}
 
         def photo(mv):

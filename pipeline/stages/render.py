@@ -82,12 +82,13 @@ class ReferenceDepths:
     depth where it has one (the demo room's exact depth), else the Gaussian model's median depth
     rendered once at the view's pose and kept in ``novel/refdepth/<view>.npz`` with the model's key."""
 
-    def __init__(self, ws, capture, model, model_key, backend: str, scale: int = 1):
+    def __init__(self, ws, capture, model, model_key, backend: str, scale: int = 1, keep: int | None = None):
         self.folder = ws.novel_dir / "refdepth"
         self.scale = max(1, int(scale))
         self.capture, self.model, self.backend = capture, model, backend
         self.model_key = str(model_key) + ("" if self.scale == 1 else f"/{self.scale}")
         self._memo: dict[str, np.ndarray] = {}
+        self.keep = keep  # at most this many depth maps in memory (the oldest go first); None: all
         self.rendered = 0
 
     def get(self, view) -> np.ndarray:
@@ -100,6 +101,8 @@ class ReferenceDepths:
             depth = np.load(registered).astype(np.float32)
         else:
             depth = self._cached(view)
+        if self.keep is not None and len(self._memo) >= self.keep:
+            self._memo.pop(next(iter(self._memo)))
         self._memo[view.name] = depth
         return depth
 
