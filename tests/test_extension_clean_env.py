@@ -24,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 from build_extension import build_extension  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
+
 BPY50_VERSION = "5.0.1"
 BPY52_PYTHON = ROOT / ".venv-bpy52" / "bin" / "python"
 # The job environment's packages (requirements.txt) that Blender's process must never see.
@@ -35,8 +37,6 @@ from importlib.util import find_spec
 zip_path, model, ws, out = sys.argv[1:5]
 res = {"importable": sorted(m for m in JOB_PACKAGES if find_spec(m) is not None)}
 import bpy, addon_utils
-
-pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
 res["version"] = list(bpy.app.version[:2])
 res["python"] = list(sys.version_info[:2])
 res["install"] = sorted(bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",

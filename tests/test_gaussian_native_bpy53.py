@@ -21,8 +21,6 @@ EEVEE_SAMPLES = 64
 NATIVE_BODY = r"""
 import importlib, math, time
 import numpy as np
-
-pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quick`
 case = json.loads(sys.argv[1])
 bg_mod = importlib.import_module(MODULE + ".pipeline.blender.gaussians")
 native = importlib.import_module(MODULE + ".pipeline.blender.gaussians_native")
