@@ -3,6 +3,7 @@ bfloat16 only on a CPU that has it natively, because emulated bfloat16 is 16-24x
 (benchmarks/bench_precision.py on an AVX2 EPYC). No GPU here: the CUDA answers are the dtype alone."""
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -17,6 +18,8 @@ from pipeline.scr.encoder import encode, load_encoder
 from pipeline.scr.precision import amp_dtype, autocast_context, cpu_has_native_bf16, describe, precision_name
 from pipeline.scr.train import SCRConfig
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def _cpuinfo_flags() -> set[str] | None:
     info = Path("/proc/cpuinfo")
@@ -30,7 +33,23 @@ def test_native_bfloat16_is_read_from_the_cpu_as_the_kernel_reports_it():
     flags = _cpuinfo_flags()
     if flags is None:
         pytest.skip("no /proc/cpuinfo flags on this system to compare with")
-    assert cpu_has_native_bf16() == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
+    capped = not torch.backends.cpu.get_cpu_capability().upper().startswith(("AVX512", "AMX"))
+    assert cpu_has_native_bf16() == (bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"}) and not capped)
+
+
+def test_kernels_capped_at_avx2_choose_float32_as_an_avx2_only_cpu(tmp_path):
+    """A bfloat16 CPU run with ``ATEN_CPU_CAPABILITY=avx2`` picks float32 by itself (what the suite's
+    no-bfloat16 run relies on)."""
+    import subprocess
+    import sys
+
+    code = ("from pipeline.scr.precision import cpu_has_native_bf16, precision_name; "
+            "print(cpu_has_native_bf16(), precision_name('cpu', None))")
+    env = {k: v for k, v in os.environ.items() if k != "POI_AUTOCAST"}
+    env.update(ATEN_CPU_CAPABILITY="avx2", ONEDNN_MAX_CPU_ISA="AVX2", PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "float32"]
 
 
 def test_explicit_settings_win_and_unset_follows_the_hardware():

@@ -7,7 +7,8 @@ float32: measured on a 2-vCPU AMD EPYC (Zen 3, AVX2 only, one thread), XFeat at 
 1.77 s in bfloat16 against 0.074 s in float32 and a head step of 5120 pixels 5.6 s against 0.34 s
 (`benchmarks/bench_precision.py`); on the Xeon with AMX the project measured before, bfloat16 is
 the fast one. ``$POI_AUTOCAST`` (``1``/``true`` or ``0``/``false``) stands in for an unset setting, so
-that a whole test suite can be run at either precision on any CPU.
+that a whole test suite can be run at either precision on any CPU; ``$ATEN_CPU_CAPABILITY=avx2``
+(with ``$ONEDNN_MAX_CPU_ISA=AVX2``) makes a bfloat16 CPU choose and compute as an AVX2-only one.
 """
 from __future__ import annotations
 
@@ -29,12 +30,17 @@ def env_autocast() -> bool | None:
 
 
 def cpu_has_native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 in hardware (AVX512-BF16 or AMX tiles)."""
+    """Whether this CPU computes bfloat16 in hardware (AVX512-BF16 or AMX tiles) and torch's kernels
+    may use it: ``$ATEN_CPU_CAPABILITY`` capped below AVX-512 (e.g. ``avx2``) means the AVX2 kernels,
+    which emulate bfloat16, so such a run computes in float32 as an AVX2-only CPU does."""
     import torch
 
     cpu = torch.cpu
     checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
-    return any(bool(getattr(cpu, name)()) for name in checks if hasattr(cpu, name))
+    if not any(bool(getattr(cpu, name)()) for name in checks if hasattr(cpu, name)):
+        return False
+    capability = getattr(getattr(torch.backends, "cpu", None), "get_cpu_capability", lambda: "AVX512")()
+    return str(capability).upper().startswith(("AVX512", "AMX"))
 
 
 def amp_dtype(device, autocast: bool | None):
