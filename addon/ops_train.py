@@ -1,6 +1,6 @@
 """Train UI: SCR training settings, Train / Cancel / Resume buttons, progress of the background job.
 
-The job runs in a separate process (``pipeline.runner.job``); its state lives in ``scene.poi_train`` and
+The job runs in a separate process (``pipeline.workspace.job``); its state lives in ``scene.poi_train`` and
 is kept up to date by ``pipeline.blender.jobs`` (timer poll, reattach when a .blend is opened).
 """
 from __future__ import annotations

@@ -37,7 +37,8 @@ def shared_data() -> Path:
 
 
 def synthetic_capture(folder: Path, width: int, height: int, n_mapping: int, n_query: int, n_mapping_up: int = 0):
-    from pipeline.blender.demo_room import SyntheticCaptureConfig, read_capture_json, render_synthetic_capture
+    from pipeline.blender.demo_room import read_capture_json, render_synthetic_capture
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
 
     marker = folder / "capture.json"
     if marker.exists():

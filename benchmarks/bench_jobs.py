@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.runner import job  # noqa: E402
+from pipeline.workspace import job  # noqa: E402
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.stages import base as stage_base, train as train_stage  # noqa: E402
 from pipeline.scr.train import train_scr  # noqa: E402
-from pipeline.runner.workspace import Workspace  # noqa: E402
+from pipeline.workspace.workspace import Workspace  # noqa: E402
 
 
 def main(argv=None) -> int:

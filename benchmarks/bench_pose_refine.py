@@ -73,7 +73,7 @@ def rerun(ws_root: Path, overrides: list[str], limit: int | None, threads: int,
 
     from pipeline.core.config import build_config
     from pipeline.io.datasets import load_rgb
-    from pipeline.runner.workspace import Workspace
+    from pipeline.workspace.workspace import Workspace
     from pipeline.scr.encoder import load_encoder
     from pipeline.scr.evaluate import pose_error
     from pipeline.scr.head import load_head

@@ -93,11 +93,12 @@ def main(argv=None) -> int:
     from pipeline.core.camera import camera_centre
     from pipeline.gaussians.model import read_ply
     from pipeline.gaussians.render import render
-    from pipeline.gaussians.train import load_image, psnr
+    from pipeline.gaussians.losses import psnr
+    from pipeline.io.images import load_image
     from pipeline.io.datasets import load_7scenes, read_7scenes_depth
-    from pipeline.runner.workspace import Workspace
+    from pipeline.workspace.workspace import Workspace
     from pipeline.stages.base import load_capture, load_novel_views
-    from pipeline.stages.render import ReferenceDepths, references_for
+    from pipeline.views.reference import ReferenceDepths, references_for
     from pipeline.views.refine import get_refiner, k_nearest_reference_views
     from pipeline.views.refiner_base import ReferenceView
     from pipeline.views.warp import WarpSettings, warp_view

@@ -40,10 +40,12 @@ def main(argv=None) -> int:
 
     from pipeline.gaussians.model import read_ply
     from pipeline.gaussians.render import render
-    from pipeline.gaussians.train import load_image, psnr
-    from pipeline.runner.workspace import Workspace
+    from pipeline.gaussians.losses import psnr
+    from pipeline.io.images import load_image
+    from pipeline.workspace.workspace import Workspace
     from pipeline.stages.base import load_capture
-    from pipeline.stages.render import ReferenceDepths, reference_choice, references_for, refine_view
+    from pipeline.stages.render import refine_view
+    from pipeline.views.reference import ReferenceDepths, reference_choice, references_for
     from pipeline.views.refine import get_refiner
     from pipeline.views.refiner_base import RefineRequest
 

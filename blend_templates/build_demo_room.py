@@ -15,7 +15,8 @@ sys.path.insert(0, ROOT)
 
 import bpy  # noqa: E402
 
-from pipeline.blender.demo_room import DEMO_ROOM_BLEND, build_room  # noqa: E402
+from pipeline.blender.demo_room import build_room  # noqa: E402
+from pipeline.core.demo_capture import DEMO_ROOM_BLEND  # noqa: E402
 
 
 def main(path=DEMO_ROOM_BLEND):

@@ -69,7 +69,7 @@ def make_small_workspace(root: Path, maupertuis: Path, n_novel: int = 3) -> Path
     from pipeline.gaussians.model import GaussianArrays, write_ply_arrays
     from pipeline.io import colmap as colmap_io
     from pipeline.io.exr import write_view_exr
-    from pipeline.runner.workspace import Workspace
+    from pipeline.workspace.workspace import Workspace
 
     ws = Workspace(root)
     ws.colmap_dir.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@ rendered again, trains again instead of reporting a stale figure."""
 import json
 
 from pipeline.runner.ablation import _run_config, comparable, run_key
-from pipeline.runner.workspace import Workspace
+from pipeline.workspace.workspace import Workspace
 
 
 def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(tmp_path):

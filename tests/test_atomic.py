@@ -104,11 +104,11 @@ def test_json_text_and_bytes_read_back_with_the_usual_permissions(tmp_path, umas
     assert sorted(x.name for x in tmp_path.iterdir()) == ["a.txt", "sub"]
 
 
-def test_job_write_json_atomic_keeps_the_job_file_format(tmp_path):
-    from pipeline.runner import job
+def test_write_job_json_keeps_the_job_file_format(tmp_path):
+    from pipeline.workspace import job
 
     p = tmp_path / "status.json"
-    job.write_json_atomic(p, {"z": np.float32(0.5), "a": np.arange(2), "p": tmp_path}, durable=False)
+    job.write_job_json(p, {"z": np.float32(0.5), "a": np.arange(2), "p": tmp_path}, durable=False)
     assert p.read_text() == json.dumps({"z": 0.5, "a": [0, 1], "p": str(tmp_path)}, indent=1)
     assert _only(tmp_path) == ["status.json"]
 

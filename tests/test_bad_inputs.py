@@ -112,7 +112,7 @@ def test_mapping_image_of_another_size_than_its_camera(tmp_path):
 
 
 def test_gaussian_training_image_of_another_size(tmp_path):
-    from pipeline.gaussians.train import load_image
+    from pipeline.io.images import load_image
 
     cam, _, _ = small_camera_view(64, 48)
     bad = write_image(tmp_path / "img_002.png", 48, 64)  # portrait file for a landscape camera
@@ -249,7 +249,7 @@ def test_scr_head_without_expected_keys(tmp_path):
 
 
 def test_truncated_job_json(tmp_path):
-    from pipeline.runner.job import read_json
+    from pipeline.workspace.job import read_json
 
     path = tmp_path / "job.json"
     path.write_text(json.dumps({"module": "x", "params": {"a": 1}}))

@@ -20,7 +20,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 import addon_utils  # noqa: E402  (part of bpy)
 
-from pipeline.runner import job as jobs_cli  # noqa: E402  (top-level package: the same protocol on disk)
+from pipeline.workspace import job as jobs_cli  # noqa: E402  (top-level package: the same protocol on disk)
 
 ROOT = Path(__file__).resolve().parents[1]
 REPO_MODULE = "poi_jobs_test"
@@ -139,7 +139,7 @@ def test_cancel_leaves_checkpoint_and_resume_finishes(extension, scene, loaded):
     # Resume waits here (WAIT), as a headless script would, and prints progress.
     fast = jobs_cli.read_json(Path(slot.workdir) / "job.json")
     fast["params"]["step_seconds"] = 0.001
-    jobs_cli.write_json_atomic(Path(slot.workdir) / "job.json", fast)
+    jobs_cli.write_job_json(Path(slot.workdir) / "job.json", fast)
     assert bpy.ops.poi.train_resume(wait="WAIT") == {"FINISHED"}
     assert slot.state == "finished" and slot.step == 200
     assert loaded[0][2]["resumed_from"] == checkpoint["step"]

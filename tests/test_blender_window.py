@@ -546,7 +546,8 @@ def _train_small_maupertuis_model(maupertuis: Path, out: Path) -> Path:
     """A 3DGS model of Maupertuis trained briefly on its four photos (300 iterations at 128 px: about
     30 s on one core): enough to look like the photos through their cameras."""
     from pipeline.gaussians.model import write_ply
-    from pipeline.gaussians.train import TrainConfig, train_gaussians
+    from pipeline.gaussians.config import TrainConfig
+    from pipeline.gaussians.train import train_gaussians
     from pipeline.io import colmap as colmap_io
 
     capture, _ = colmap_io.read_model(maupertuis / "reconstruction", image_dir=maupertuis / "images")

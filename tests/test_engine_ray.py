@@ -227,7 +227,7 @@ def test_fencing_marks_a_job_of_a_lost_host_failed_so_that_it_resumes(tmp_path):
     """A stage job whose status still says running on another machine that left the cluster: its
     process cannot be checked from here, so the retried task marks it failed (and resumes it)."""
     from pipeline.runner.engine_ray import fence_lost_jobs
-    from pipeline.runner.job import read_status, start_job, wait_job
+    from pipeline.workspace.job import read_status, start_job, wait_job
 
     workdir = tmp_path / "jobs" / "train"
     start_job("count_test", {"steps": 2, "step_seconds": 0.01}, workdir)

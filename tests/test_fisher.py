@@ -209,7 +209,7 @@ def test_fisher_job_entry_writes_the_picked_views(tmp_path):
 
     from pipeline.views.sampling import run_fisher_job as run_job, write_fisher_job_input
     from pipeline.gaussians.model import write_ply
-    from pipeline.runner.job import JobReporter
+    from pipeline.workspace.job import JobReporter
     from pipeline.views.sampling import views_from_json
 
     model = two_cluster_model(30)

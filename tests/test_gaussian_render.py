@@ -11,7 +11,7 @@ import torch
 from pipeline.core.camera import (PinholeCamera, blender_matrix_from_pose, blender_params_from_pinhole, look_at_pose,
                              matrix_to_quat_wxyz, project_points, quat_wxyz_to_matrix)
 from pipeline.core.errors import StageError
-from pipeline.gaussians.render import choose_backend, render, render_reference
+from pipeline.gaussians.render import choose_backend, render
 from pipeline.gaussians.model import SH_C0, GaussianModel, rgb_to_sh_dc, write_ply
 
 torch.set_num_threads(2)
@@ -152,7 +152,7 @@ def test_fused_kernels_match_plain_torch_reference():
     a = model.clone().requires_grad_(True)
     b = model.clone().requires_grad_(True)
     fa = render(a, cam, R, t, backend="cpu", background=(0.3, 0.3, 0.3))
-    fb = render_reference(b, cam, R, t, background=(0.3, 0.3, 0.3))
+    fb = render(b, cam, R, t, backend="torch", background=(0.3, 0.3, 0.3))
     for k in ("rgb", "alpha", "depth"):
         torch.testing.assert_close(fa[k], fb[k], rtol=1e-10, atol=1e-10)
     assert 0.2 < fa["alpha"].mean() < 1.0
@@ -163,31 +163,30 @@ def test_fused_kernels_match_plain_torch_reference():
         torch.testing.assert_close(getattr(a, name).grad, getattr(b, name).grad, rtol=1e-8, atol=1e-9)
 
 
-def test_screen_space_gradient_probe_and_visibility():
-    """means2d_probe.grad = dL/d(means2d) of the plain-torch projection (densification statistic)."""
-    from pipeline.gaussians.render import normalise_depth, project_gaussians
-    from pipeline.gaussians.render_cpu import rasterize
-
+def test_meta_gives_the_screen_space_gradient_and_radii_on_every_cpu_path():
+    """meta["means2d"].grad = dL/d(means2d) (the densification statistic): the fused kernel's
+    (one row per Gaussian, a leaf) equals the plain-torch projection's (the projected rows)."""
     model, cam, R, t = random_scene(120, seed=9, image=(64, 48))
     model.means[:10] -= torch.as_tensor(R[2]) * 5.0  # some behind the camera
-    probe = torch.zeros(120, 2, dtype=torch.float64, requires_grad=True)
-    out = render(model.clone().requires_grad_(True), cam, R, t, backend="cpu", means2d_probe=probe)
     w = torch.rand(48, 64, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    out = render(model.clone().requires_grad_(True), cam, R, t, backend="cpu")
+    ref = render(model.clone().requires_grad_(True), cam, R, t, backend="torch")
+    ref["meta"]["means2d"].retain_grad()  # a non-leaf of the torch path's graph
     (out["rgb"] * w).sum().backward()
-
-    proj = project_gaussians(model.clone().requires_grad_(True), cam, R, t)
-    m2d = proj["means2d"]
-    m2d.retain_grad()
-    rgb, *_ = rasterize(m2d, proj["conics"], proj["colors"], proj["opacities"], proj["depths"],
-                        torch.zeros(3, dtype=torch.float64), proj["extents"], 64, 48)
-    (rgb * w).sum().backward()
-    idx = proj["index"]
-    assert torch.equal(torch.nonzero(out["visible"]).squeeze(1), idx)
-    assert not out["visible"][:10].any() and len(idx) > 60
-    torch.testing.assert_close(probe.grad[idx], m2d.grad, rtol=1e-8, atol=1e-10)
-    assert probe.grad[~out["visible"]].abs().max() == 0
-    torch.testing.assert_close(out["means2d"][idx], m2d.detach())
-    torch.testing.assert_close(out["radii"][idx], proj["extents"].max(dim=1).values)
+    (ref["rgb"] * w).sum().backward()
+    fused, torch_path = out["meta"], ref["meta"]
+    idx = torch_path["gaussian_ids"]
+    assert fused["gaussian_ids"] is None and fused["means2d"].is_leaf
+    visible = fused["radii"] > 0
+    assert torch.equal(torch.nonzero(visible).squeeze(1), idx)
+    assert not visible[:10].any() and len(idx) > 60
+    torch.testing.assert_close(fused["means2d"].grad[idx], torch_path["means2d"].grad, rtol=1e-8, atol=1e-10)
+    assert fused["means2d"].grad[~visible].abs().max() == 0
+    torch.testing.assert_close(fused["means2d"].detach()[idx], torch_path["means2d"].detach())
+    torch.testing.assert_close(fused["radii"][idx], torch_path["radii"])
+    assert (fused["width"], fused["height"]) == (torch_path["width"], torch_path["height"]) == (64, 48)
+    with torch.no_grad():  # no gradient wanted: means2d is plain values
+        assert not render(model, cam, R, t, backend="cpu")["meta"]["means2d"].requires_grad
 
 
 def test_float32_matches_float64():

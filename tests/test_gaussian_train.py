@@ -11,10 +11,14 @@ import torch
 from pipeline.core.camera import PinholeCamera, look_at_pose
 from pipeline.core.errors import ConfigError, InputError
 from pipeline.gaussians.exposure import ExposureModel, load_exposure_model, luminance_histogram, save_exposure_model
+from pipeline.gaussians import config as gc
+from pipeline.gaussians import losses
 from pipeline.gaussians import train as gt
+from pipeline.gaussians.strategy import DefaultStrategy, DensifyStats, reset_opacity
+from pipeline.io.images import load_image
 
 # The 150-iteration trainer tests' own schedule (densifying from step 2, every 20) and SH degree:
-# the pipeline's short-run floors (gaussians.train.schedule) would not densify a 150-step run at all.
+# the pipeline's short-run floors (gaussians.config.schedule) would not densify a 150-step run at all.
 SHORT_RUN = dict(sh_degree=3, densify_from=2, densify_every=20, max_side=0)
 
 torch.set_num_threads(2)
@@ -39,10 +43,10 @@ def test_ssim_matches_an_independent_opencv_implementation():
     rng = np.random.default_rng(0)
     a = cv2.GaussianBlur(rng.uniform(0, 1, (40, 56, 3)), (5, 5), 1.0)
     b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1)
-    ours = float(gt.ssim(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)))
+    ours = float(losses.ssim(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)))
     assert ours == pytest.approx(_ssim_opencv(a, b), abs=1e-9)
     assert 0.3 < ours < 0.99
-    assert float(gt.ssim(torch.tensor(a), torch.tensor(a))) == pytest.approx(1.0, abs=1e-9)
+    assert float(losses.ssim(torch.tensor(a), torch.tensor(a))) == pytest.approx(1.0, abs=1e-9)
 
 
 def test_photometric_loss_is_l1_plus_weighted_dssim():
@@ -50,10 +54,10 @@ def test_photometric_loss_is_l1_plus_weighted_dssim():
     a = torch.tensor(rng.uniform(0, 1, (24, 32, 3)), dtype=torch.float64)
     b = (a + 0.1).clamp(0, 1)
     l1 = float((a - b).abs().mean())
-    s = float(gt.ssim(a, b))
-    assert float(gt.photometric_loss(a, b, 0.2)) == pytest.approx(0.8 * l1 + 0.2 * (1 - s), rel=1e-12)
-    assert float(gt.photometric_loss(a, a, 0.2)) == pytest.approx(0.0, abs=1e-12)
-    assert gt.psnr(np.zeros((4, 4, 3)), np.full((4, 4, 3), 0.1)) == pytest.approx(20.0)
+    s = float(losses.ssim(a, b))
+    assert float(losses.photometric_loss(a, b, 0.2)) == pytest.approx(0.8 * l1 + 0.2 * (1 - s), rel=1e-12)
+    assert float(losses.photometric_loss(a, a, 0.2)) == pytest.approx(0.0, abs=1e-12)
+    assert losses.psnr(np.zeros((4, 4, 3)), np.full((4, 4, 3), 0.1)) == pytest.approx(20.0)
 
 
 def test_masked_psnr_counts_only_the_masked_pixels():
@@ -62,12 +66,12 @@ def test_masked_psnr_counts_only_the_masked_pixels():
     render[:, :2] = 0.0  # wrong by 0.1 on the left half, exact on the right
     mask = np.zeros((4, 4), bool)
     mask[:, 2:] = True
-    assert gt.psnr(render, target, mask) == float("inf")
-    assert gt.psnr(render, target, ~mask) == pytest.approx(20.0)
-    assert gt.psnr(render, target) == pytest.approx(20.0 + 10 * np.log10(2))
-    assert np.isnan(gt.psnr(render, target, np.zeros((4, 4), bool)))
+    assert losses.psnr(render, target, mask) == float("inf")
+    assert losses.psnr(render, target, ~mask) == pytest.approx(20.0)
+    assert losses.psnr(render, target) == pytest.approx(20.0 + 10 * np.log10(2))
+    assert np.isnan(losses.psnr(render, target, np.zeros((4, 4), bool)))
     with pytest.raises(ValueError, match="mask of shape"):
-        gt.psnr(render, target, np.ones((2, 2), bool))
+        losses.psnr(render, target, np.ones((2, 2), bool))
 
 
 # ----------------------------------------------------------------------------- schedule and images
@@ -76,14 +80,14 @@ def test_depth_loss_is_the_relative_error_where_target_and_render_exist():
     depth = torch.tensor([[2.0, 3.0], [1.0, 5.0]], requires_grad=True)
     alpha = torch.tensor([[1.0, 0.9], [0.2, 1.0]])
     target = torch.tensor([[2.5, 3.0], [4.0, 0.0]])  # (1, 0): barely covered; (1, 1): unknown depth
-    loss = gt.depth_loss(depth, alpha, target)
+    loss = losses.depth_loss(depth, alpha, target)
     assert loss.item() == pytest.approx((0.5 / 2.5 + 0.0) / 2)
     loss.backward()
     assert depth.grad[1, 0] == 0 and depth.grad[1, 1] == 0 and depth.grad[0, 0] < 0
-    assert gt.depth_loss(depth, alpha, torch.zeros(2, 2)).item() == 0.0
+    assert losses.depth_loss(depth, alpha, torch.zeros(2, 2)).item() == 0.0
     cfg = gt.TrainConfig(iterations=100, lambda_depth=0.5)
-    assert gt.depth_weight(cfg, 0) == pytest.approx(0.5) and gt.depth_weight(cfg, 100) == pytest.approx(0.005)
-    assert gt.depth_weight(gt.TrainConfig(iterations=100), 50) == 0.0
+    assert gc.depth_weight(cfg, 0) == pytest.approx(0.5) and gc.depth_weight(cfg, 100) == pytest.approx(0.005)
+    assert gc.depth_weight(gt.TrainConfig(iterations=100), 50) == 0.0
 
 
 def test_schedule_compresses_inria_fractions_and_lr_decays_to_final():
@@ -93,10 +97,10 @@ def test_schedule_compresses_inria_fractions_and_lr_decays_to_final():
     assert gt.TrainConfig(iterations=3000, sh_degree=3) == cfg  # unset schedule fields follow iterations
     full = gt.TrainConfig.for_iterations(30_000)
     assert (full.densify_every, full.opacity_reset_every, full.densify_until) == (100, 3000, 15_000)
-    assert [gt.active_sh_degree(cfg, i) for i in (0, 99, 100, 250, 2999)] == [0, 0, 1, 2, 3]
-    assert gt.position_lr(cfg, 0, 2.0) == pytest.approx(1.6e-4 * 2.0)
-    assert gt.position_lr(cfg, 3000, 2.0) == pytest.approx(1.6e-6 * 2.0)
-    assert gt.position_lr(cfg, 1500, 2.0) == pytest.approx(math.sqrt(1.6e-4 * 1.6e-6) * 2.0)
+    assert [gc.active_sh_degree(cfg, i) for i in (0, 99, 100, 250, 2999)] == [0, 0, 1, 2, 3]
+    assert gc.position_lr(cfg, 0, 2.0) == pytest.approx(1.6e-4 * 2.0)
+    assert gc.position_lr(cfg, 3000, 2.0) == pytest.approx(1.6e-6 * 2.0)
+    assert gc.position_lr(cfg, 1500, 2.0) == pytest.approx(math.sqrt(1.6e-4 * 1.6e-6) * 2.0)
     with pytest.raises(ConfigError, match="unknown training settings: bogus"):
         gt.TrainConfig.from_dict({"bogus": 1})
 
@@ -108,14 +112,14 @@ def test_load_image_at_reduced_resolution_and_bad_files(tmp_path):
     cfg = gt.TrainConfig(max_side=32)
     cam = PinholeCamera(64, 48, 50, 50, 32, 24)
     assert gt.training_size(cam, cfg) == (32, 24)
-    small = gt.load_image(tmp_path / "a.png", gt.training_size(cam, cfg))
+    small = load_image(tmp_path / "a.png", gt.training_size(cam, cfg))
     assert small.shape == (24, 32, 3) and small.dtype == np.float32
     assert np.allclose(small[:, :16], (1, 0, 0)) and np.allclose(small[:, 16:], 0)
     (tmp_path / "bad.png").write_bytes(b"not an image")
     with pytest.raises(InputError, match="bad.png: cannot decode image"):
-        gt.load_image(tmp_path / "bad.png")
+        load_image(tmp_path / "bad.png")
     with pytest.raises(InputError, match="missing.png: image file not found"):
-        gt.load_image(tmp_path / "missing.png")
+        load_image(tmp_path / "missing.png")
 
 
 # ----------------------------------------------------------------------------- exposure model
@@ -227,11 +231,11 @@ def test_densify_clones_small_splits_large_and_prunes_transparent():
     opt.step()
     opt.zero_grad()
     big_scale = params["log_scales"][1].detach().exp().clone()
-    stats = gt.DensifyStats.zeros(4)
+    stats = DensifyStats.zeros(4)
     stats.add(torch.tensor([2e-3, 2e-3, 1e-4, 1e-4]), torch.ones(4, dtype=torch.bool), torch.ones(4))
     stats.add(torch.tensor([2e-3, 2e-3, 1e-4, 1e-4]), torch.tensor([True, True, True, False]), torch.ones(4))
-    res = gt.densify_and_prune(params, opt, stats, cfg, extent, prune_screen=False,
-                               generator=torch.Generator().manual_seed(0))
+    res = DefaultStrategy.from_config(cfg).densify_and_prune(params, opt, stats, extent, prune_screen=False,
+                                                             generator=torch.Generator().manual_seed(0))
     assert (res["cloned"], res["split"], res["pruned"], res["count"]) == (1, 1, 1, 5)
     ids = params["sh_dc"][:, 0, 0].detach().round().int().tolist()
     assert sorted(ids) == [0, 0, 1, 1, 2]  # the clone's copy, two halves of the split, the rest
@@ -246,7 +250,6 @@ def test_densify_clones_small_splits_large_and_prunes_transparent():
         p = group["params"][0]
         assert p is params[group["name"]]
         assert opt.state[p]["exp_avg"].shape == p.shape
-    assert len(res["stats"].denom) == 5 and float(res["stats"].denom.sum()) == 0
     loss = sum((p ** 2).sum() for p in params.values())
     loss.backward()
     opt.step()  # still a valid optimizer
@@ -256,10 +259,10 @@ def test_densify_respects_the_gaussian_cap_and_screen_pruning():
     cfg = gt.TrainConfig(densify_grad_threshold=1e-3, max_gaussians=5, max_screen_size=20)
     params = _params([[i, 0, 0] for i in range(4)], [math.log(0.005)] * 4)
     opt = gt.make_optimizer(params, cfg, 1.0)
-    stats = gt.DensifyStats.zeros(4)
+    stats = DensifyStats.zeros(4)
     stats.add(torch.tensor([2e-3, 5e-3, 3e-3, 4e-3]), torch.ones(4, dtype=torch.bool),
               torch.tensor([1.0, 1.0, 30.0, 1.0]))
-    res = gt.densify_and_prune(params, opt, stats, cfg, 1.0, prune_screen=True)
+    res = DefaultStrategy.from_config(cfg).densify_and_prune(params, opt, stats, 1.0, prune_screen=True)
     # only one clone fits under the cap: the largest gradient (id 1); id 2 is too big on screen
     assert res["cloned"] == 1
     assert sorted(params["sh_dc"][:, 0, 0].detach().round().int().tolist()) == [0, 1, 1, 3]
@@ -274,7 +277,7 @@ def test_opacity_reset_caps_opacity_and_clears_its_moments():
     sum((p ** 2).sum() for p in params.values()).backward()
     opt.step()
     before = params["opacity_logits"].detach().clone()
-    gt.reset_opacity(params, opt)
+    reset_opacity(params, opt)
     op = torch.sigmoid(params["opacity_logits"].detach())
     assert op[0].item() == pytest.approx(0.01, rel=1e-5)
     assert params["opacity_logits"][1].item() == pytest.approx(float(before[1]))
@@ -282,24 +285,47 @@ def test_opacity_reset_caps_opacity_and_clears_its_moments():
     assert float(opt.state[params["means"]]["exp_avg"].abs().sum()) > 0
 
 
-def test_view_space_gradient_fallback_recovers_the_screen_gradient():
-    """The fallback statistic: 2D gradient recovered from 3D mean gradients through the projection."""
+def test_strategy_reads_the_same_statistics_from_each_backends_meta_and_densifies_on_schedule():
+    """DefaultStrategy takes dL/d(means2d) and radii from render()'s meta: the fused kernel (one row
+    per Gaussian) and the plain-torch path (projected rows only) give the same statistics; on the
+    schedule's step it densifies and starts fresh statistics."""
+    from pipeline.gaussians.render import render
+
     torch.manual_seed(0)
-    cam = PinholeCamera(80, 60, 70.0, 72.0, 40.0, 30.0)
+    cam = PinholeCamera(64, 48, 60.0, 60.0, 32.0, 24.0)
     R, t = look_at_pose(np.array([0.0, -3.0, 0.5]), np.zeros(3))
-    n = 50
-    params = _params(torch.randn(n, 3).mul(0.5).tolist(), [-3.0] * n)
-    w = torch.randn(n, 2)
-    Rm, tv = torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32)
-    Xc = params["means"] @ Rm.T + tv
-    uv = torch.stack([cam.fx * Xc[:, 0] / Xc[:, 2] + cam.cx, cam.fy * Xc[:, 1] / Xc[:, 2] + cam.cy], 1)
-    (w * uv).sum().backward()  # d loss / d uv = w exactly
-    got = gt.view_space_gradient_norm(params["means"].grad, params, cam, R, t)
-    want = (w * torch.tensor([cam.width / 2, cam.height / 2])).norm(dim=1)
-    assert torch.allclose(got, want, rtol=1e-3)
-    uv_np, radii, visible = gt.screen_footprint(params, cam, R, t)
-    assert torch.allclose(uv_np, uv.detach(), atol=1e-3)
-    assert bool((radii[visible] >= 1).all())
+    n = 80
+    params = _params(torch.randn(n, 3).mul(0.5).tolist(), [-2.5] * n)
+    cfg = gt.TrainConfig(densify_from=0, densify_every=2, densify_until=10, opacity_reset_every=100,
+                         densify_grad_threshold=1e-6)
+    strategy = DefaultStrategy.from_config(cfg)
+    target = torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(1))
+    states = []
+    for backend in ("cpu", "torch"):
+        state = strategy.initialize_state(n)
+        out = render(gt.model_from_params(params, 1), cam, R, t, backend=backend)
+        strategy.step_pre_backward(out["meta"])
+        (out["rgb"] - target).abs().mean().backward()
+        strategy.update_state(state, out["meta"], n)
+        states.append(state)
+        for p in params.values():
+            p.grad = None
+    a, b = states
+    assert int(a.denom.sum()) > 40 and torch.equal(a.denom, b.denom)
+    torch.testing.assert_close(a.grad_accum, b.grad_accum, rtol=1e-4, atol=1e-9)
+    torch.testing.assert_close(a.max_radii, b.max_radii)
+    # step 1 (iteration 2 of the schedule): densify every Gaussian above the tiny threshold
+    opt = gt.make_optimizer(params, cfg, 1.0)
+    out = render(gt.model_from_params(params, 1), cam, R, t, backend="torch")
+    strategy.step_pre_backward(out["meta"])
+    (out["rgb"] - target).abs().mean().backward()
+    opt.step()
+    counts = strategy.step_post_backward(params, opt, a, 1, out["meta"], extent=1.0,
+                                         generator=torch.Generator().manual_seed(0))
+    assert counts["cloned"] + counts["split"] > 0
+    assert len(params["means"]) == len(a.denom) and float(a.denom.sum()) == 0  # fresh statistics
+    assert strategy.step_post_backward(params, opt, a, 10, out["meta"], extent=1.0) == {"cloned": 0, "split": 0,
+                                                                                         "pruned": 0}
 
 
 # ----------------------------------------------------------------------------- end to end (tiny room)
@@ -307,7 +333,8 @@ def test_view_space_gradient_fallback_recovers_the_screen_gradient():
 @pytest.fixture(scope="module")
 def tiny_room(tmp_path_factory):
     """The demo room rendered by Blender (Cycles, bpy module) at 64x48 from known cameras."""
-    from pipeline.blender.demo_room import SyntheticCaptureConfig, render_synthetic_capture
+    from pipeline.blender.demo_room import render_synthetic_capture
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
 
     out = tmp_path_factory.mktemp("room")
     return render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=16, n_query=4, width=64, height=48,

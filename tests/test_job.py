@@ -1,7 +1,7 @@
 """Background jobs with real subprocesses: progress, cancel + resume, crashes, detached survival, kill -9.
 
 Every job here runs the built-in ``count_test`` kind (sums i*i, checkpoints every step) in a real
-child Python process started through pipeline.runner.job; nothing is mocked.
+child Python process started through pipeline.workspace.job; nothing is mocked.
 """
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.runner import job
 from pipeline.core.errors import InputError, StageError
+from pipeline.runner.job_worker import resolve_job_kind
+from pipeline.workspace import job
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -48,7 +49,7 @@ def progress_events(workdir):
 
 def start_detached_launcher(workdir, params):
     """A launcher process in its own session that starts a job, prints its pid and waits to be killed."""
-    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r}); from pipeline.runner.job import start_job; "
+    code = (f"import sys, time; sys.path.insert(0, {str(ROOT)!r}); from pipeline.workspace.job import start_job; "
             f"j = start_job('count_test', {params!r}, {str(workdir)!r}, python=sys.executable); "
             "print(j.pid, flush=True); time.sleep(120)")
     launcher = subprocess.Popen([PY, "-c", code], stdout=subprocess.PIPE, text=True, start_new_session=True)
@@ -216,7 +217,7 @@ def test_worker_runs_as_module_and_as_script_path(tmp_path):
     for how in ("module", "script"):
         workdir = tmp_path / how
         workdir.mkdir()
-        job.write_json_atomic(workdir / job.JOB_FILE, {"kind": "count_test", "params": {"steps": 3, "step_seconds": 0}})
+        job.write_job_json(workdir / job.JOB_FILE, {"kind": "count_test", "params": {"steps": 3, "step_seconds": 0}})
         argv = ["-m", "pipeline.runner.job_worker"] if how == "module" else [str(ROOT / "pipeline" / "runner" / "job_worker.py")]
         done = subprocess.run([PY, *argv, str(workdir)], cwd=ROOT if how == "module" else tmp_path,
                               capture_output=True, text=True, timeout=60)
@@ -225,9 +226,9 @@ def test_worker_runs_as_module_and_as_script_path(tmp_path):
 
 
 def test_job_kinds_resolve_inside_the_package():
-    assert job.resolve_job_kind("count_test") is job._count_test_job
+    assert resolve_job_kind("count_test") is job._count_test_job
     with pytest.raises(StageError, match="unknown job kind 'nope'"):
-        job.resolve_job_kind("nope")
+        resolve_job_kind("nope")
     for kind, target in job.JOB_KINDS.items():
         assert target.startswith("pipeline.") and ":" in target, kind
 
@@ -268,7 +269,7 @@ def test_find_job_python_order_and_errors(tmp_path, monkeypatch):
 
 def test_terminal_gets_a_tqdm_bar(tmp_path):
     """On a TTY (a real pseudo-terminal, 100 columns) progress is a tqdm bar with the metrics."""
-    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from pipeline.runner import job; "
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from pipeline.workspace import job; "
             f"s = job.run_job_blocking('count_test', {{'steps': 5, 'step_seconds': 0.02}}, {str(tmp_path / 'run')!r}, "
             "python=sys.executable); print('STATE', s.state)")
     pid, fd = pty.fork()

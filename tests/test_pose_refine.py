@@ -349,8 +349,8 @@ def test_evaluate_writes_both_poses_and_the_medians_before_and_after(tmp_path):
 def test_the_report_shows_before_and_after(tmp_path):
     from pipeline.core.capture import Capture, write_capture_json
     from pipeline.core.config import build_config
-    from pipeline.runner.report import write_report
-    from pipeline.runner.workspace import Workspace
+    from pipeline.stages.report_writer import write_report
+    from pipeline.workspace.workspace import Workspace
     from pipeline.scr.evaluate import evaluate
 
     ws = Workspace(tmp_path / "ws")

@@ -1,12 +1,13 @@
-"""How the render stage drives a refiner (pipeline.stages.render): the geometry request, the
-references it builds, old image-only backends, and the errors a user sees."""
+"""How the render stage drives a refiner (pipeline.stages.render, pipeline.views.reference): the
+geometry request, the references it builds, old image-only backends, and the errors a user sees."""
 import numpy as np
 import pytest
 
 from pipeline.core.camera import PinholeCamera
 from pipeline.core.capture import Capture, View
 from pipeline.core.errors import StageError
-from pipeline.stages.render import references_for, refine_view
+from pipeline.stages.render import refine_view
+from pipeline.views.reference import references_for
 from pipeline.views.refine import get_refiner
 from pipeline.views.refiner_base import IdentityRefiner, RefineRequest, ReferenceView
 
@@ -80,7 +81,8 @@ def test_a_shared_reference_pool_takes_each_views_nearest_and_at_most_one_refere
     """render.reference_pool = "shared": references come from the views that are some novel view's
     nearest, so the reference depths to render are at most one per novel view; each view keeps its
     own nearest first. The names of the chosen references enter the view's render key."""
-    from pipeline.stages.render import reference_choice, view_render_key
+    from pipeline.stages.render import view_render_key
+    from pipeline.views.reference import reference_choice
 
     cam = PinholeCamera(16, 12, 20.0, 20.0, 8.0, 6.0)
     mapping = [View(f"m{i:02d}.png", cam, np.eye(3), np.array([-0.05 * i, 0.0, 0.0])) for i in range(40)]

@@ -310,14 +310,16 @@ def test_filter_modes_and_gate():
     assert PoIFilter(is_novel, "poa").active.all()
     por = PoIFilter(is_novel, "por", por_count=2, seed=1)
     assert int(por.active.sum()) == 4 and por.novel_kept == 2
-    f = PoIFilter(is_novel, "poi", tau_r=10.0, warmup=5)
+    f = PoIFilter(is_novel, "poi", tau_r=10.0, earliest=5)  # no latest: the gate opens at 5 whatever the error
     batch = torch.tensor([0, 1, 2, 3, 4])
     err = torch.tensor([50.0, 1.0, 50.0, 3.0, 2.0])
     valid = torch.tensor([True, True, True, True, False])
-    assert f.update(batch, err, valid, iteration=4) == 0  # warm-up: nothing leaves
-    assert f.update(batch, err, valid, iteration=5) == 2  # entry 2 (error) and 4 (invalid depth)
+    f.step(4, batch, err, valid)
+    assert f.gate_at is None and f.novel_kept == 4  # warm-up: nothing leaves
+    f.step(5, batch, err, valid)
+    assert f.gate_at == 5 and f.novel_kept == 2  # entry 2 (error) and 4 (invalid depth)
     assert f.active.tolist() == [True, True, False, True, False, True]  # mapping entry 0 stays
-    f.update(torch.tensor([2]), torch.tensor([0.0]), torch.tensor([True]), iteration=6)
+    f.step(6, torch.tensor([2]), torch.tensor([0.0]), torch.tensor([True]))
     assert not f.active[2]  # rejection is for good
     assert f.poi_fraction == 0.5 and f.rejected_at[4] == 5
     with pytest.raises(InputError, match="novel set is empty"):

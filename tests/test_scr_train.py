@@ -158,9 +158,10 @@ def test_decay_from_the_gate_reaches_training(tiny_scene):
     from pipeline.scr.train import decay_start
 
     cfg = SCRConfig.from_dict({"mode": "poi", "w_decay_from": "gate", "iterations": 20})
-    filt = PoIFilter(torch.tensor([False, True]), "poi", warmup=21)  # the gate shut: "not yet" = N + 1
+    filt = PoIFilter(torch.tensor([False, True]), "poi", earliest=6, latest=16)
+    assert filt.gate_at is None
     assert [decay_start(cfg, filt, it) for it in (0, 7)] == [0, 7]  # shut: start = now, the weight is w_max
-    filt.warmup = 9  # opened at 9
+    filt.gate_at = 9  # opened at 9
     assert [decay_start(cfg, filt, it) for it in (9, 15)] == [9, 9]
     assert decay_start(SCRConfig.from_dict({"mode": "poi", "iterations": 20}), filt, 15) == 0  # default: start
     with pytest.raises(Exception, match="w_decay_from"):
@@ -179,6 +180,40 @@ def test_decay_from_the_gate_reaches_training(tiny_scene):
         assert torch.equal(v, b.head.state_dict()[k]), k
 
 
+def test_hooks_see_the_encoding_the_gate_and_the_end(tiny_scene):
+    """train_scr's hooks: before the buffer is encoded, at the start, at the end of the iteration
+    at which the gate opened (its state: the iterations done, the filter's gate_at) and at the end;
+    a hook that does nothing leaves the run as it is."""
+    from pipeline.scr.train import TrainHook
+
+    class Record(TrainHook):
+        def __init__(self):
+            self.seen = []
+
+        def before_encoding(self, cfg):
+            self.seen.append("encoding")
+
+        def on_start(self, state):
+            self.seen.append(("start", state.start, state.iteration))
+
+        def on_gate_open(self, state):
+            self.seen.append(("gate", state.iteration, state.filt.gate_at))
+
+        def on_end(self, state, status):
+            self.seen.append((status, state.iteration))
+
+    mapping, novel = tiny_scene
+    cfg = dict(TINY, mode="poi", iterations=20, warmup_fraction=0.25, tau_r=1e6, hold_novel_until_gate=True)
+    rec = Record()
+    res = train_scr(cfg, mapping, novel, hooks=[rec, TrainHook()])
+    gate = res.gate_opened_at
+    assert gate == 5  # tau_r so large the gate opens at the earliest iteration
+    assert rec.seen == ["encoding", ("start", 0, 0), ("gate", gate + 1, gate), ("finished", 20)]
+    plain = train_scr(cfg, mapping, novel)
+    for k, v in plain.head.state_dict().items():
+        assert torch.equal(v, res.head.state_dict()[k]), k
+
+
 @pytest.mark.slow
 def test_base_fork_at_the_gate_equals_a_base_run_from_the_start(tiny_scene, tmp_path):
     """BaseFork: a poi run that holds its novel pixels trains as base mode up to its gate, so the
@@ -187,13 +222,13 @@ def test_base_fork_at_the_gate_equals_a_base_run_from_the_start(tiny_scene, tmp_
     thread counts may change float rounding). Where no fork is possible the signal says why."""
     import json as _json
 
-    from pipeline.scr.train import BaseFork
+    from pipeline.scr.base_fork import BaseFork
 
     mapping, novel = tiny_scene
     poi = dict(TINY, mode="poi", iterations=20, warmup_fraction=0.25, tau_r=1e6, hold_novel_until_gate=True)
     fork = BaseFork(tmp_path / "base", tmp_path / "fork.json", threads_after=1)
     rep = Reporter(tmp_path / "poi")
-    forked = train_scr(poi, mapping, novel, reporter=rep, fork=fork)
+    forked = train_scr(poi, mapping, novel, reporter=rep, hooks=[fork])
     gate = forked.gate_opened_at
     assert gate is not None and 0 < gate < 19
     assert _json.loads(fork.signal.read_text()) == {"forked_at": gate + 1, "reason": ""}
@@ -222,13 +257,13 @@ def test_base_fork_at_the_gate_equals_a_base_run_from_the_start(tiny_scene, tmp_
             assert a[k] == b[k], k
 
     # a base run already past the gate keeps its checkpoint; the poi run says so and keeps its threads
-    train_scr(poi, mapping, novel, fork=BaseFork(fork.workdir, fork.signal, threads_after=2))
+    train_scr(poi, mapping, novel, hooks=[BaseFork(fork.workdir, fork.signal, threads_after=2)])
     assert torch.get_num_threads() == 1
     assert _json.loads(fork.signal.read_text())["forked_at"] is None
     assert "already" in _json.loads(fork.signal.read_text())["reason"]
     for mode_cfg, why in ((dict(poi, hold_novel_until_gate=False), "holds the novel pixels"),
                           (dict(poi, mode="poa"), "holds the novel pixels")):
-        train_scr(mode_cfg, mapping, novel, fork=BaseFork(tmp_path / "x", tmp_path / "no.json"))
+        train_scr(mode_cfg, mapping, novel, hooks=[BaseFork(tmp_path / "x", tmp_path / "no.json")])
         assert why in _json.loads((tmp_path / "no.json").read_text())["reason"]
         assert not (tmp_path / "x").exists() or not list((tmp_path / "x").glob("checkpoint-*"))
 

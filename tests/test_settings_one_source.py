@@ -27,8 +27,8 @@ def _field_defaults(cls) -> dict:
 
 def _mirrors():
     """(settings class, {field: schema key}) of every class that mirrors schema keys."""
-    from pipeline.blender.demo_room import SyntheticCaptureConfig
-    from pipeline.gaussians.train import SCHEMA_FIELDS, TrainConfig
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
+    from pipeline.gaussians.config import SCHEMA_FIELDS, TrainConfig
     from pipeline.scr.buffer import BufferConfig
     from pipeline.scr.train import SCRConfig
     from pipeline.views.sampling import SamplingSettings
@@ -69,8 +69,8 @@ def test_every_schema_key_of_a_settings_section_has_its_field():
 def test_run_py_defaults_build_the_classes_defaults():
     """The default config, through the code the stages use, gives the classes' defaults: the
     panel (which starts from the classes' and the properties' defaults) and run.py agree."""
-    from pipeline.blender.demo_room import SyntheticCaptureConfig
-    from pipeline.gaussians.train import TrainConfig
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
+    from pipeline.gaussians.config import TrainConfig
     from pipeline.stages.capture import demo_capture_config
     from pipeline.stages.sample import sampling_settings
     from pipeline.views.sampling import SamplingSettings
@@ -106,8 +106,8 @@ def _bad_values(spec):
 
 def _build(cls, name, value):
     """Make ``cls`` with one field set the way the pipeline does (validating where it validates)."""
-    from pipeline.blender.demo_room import SyntheticCaptureConfig
-    from pipeline.gaussians.train import TrainConfig
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
+    from pipeline.gaussians.config import TrainConfig
     from pipeline.scr.train import SCRConfig
     from pipeline.views.sampling import SamplingSettings
 
@@ -146,7 +146,7 @@ def _check_option(key, value):
 
 
 def test_unknown_training_settings_are_config_errors():
-    from pipeline.gaussians.train import TrainConfig, config_from_params
+    from pipeline.gaussians.config import TrainConfig, config_from_params
 
     for make in (TrainConfig.from_dict, config_from_params):
         with pytest.raises(ConfigError, match="unknown training settings: bogus"):

@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.core.config import build_config
 from pipeline.stages import run_pipeline
-from pipeline.runner.workspace import Workspace
+from pipeline.workspace.workspace import Workspace
 
 
 def _capture(tmp_path, redkitchen, **scene):

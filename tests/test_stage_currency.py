@@ -17,7 +17,7 @@ import pytest
 
 from pipeline.core.config import build_config
 from pipeline.core.errors import StageError
-from pipeline.runner.workspace import Workspace
+from pipeline.workspace.workspace import Workspace
 from pipeline.stages import run_stage, stale_reason
 from pipeline.stages.base import Stage, StageContext, file_signature, why_not_current
 

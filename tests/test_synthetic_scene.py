@@ -5,11 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.blender.demo_room import build_room, describe_room, open_room, read_capture_json, render_synthetic_capture
 from pipeline.core.camera import project_points
-from pipeline.blender.demo_room import (
-    DEMO_ROOM_BLEND, SyntheticCaptureConfig, build_room, camera_path, describe_room, open_room, read_capture_json,
-    render_synthetic_capture,
-)
+from pipeline.core.demo_capture import DEMO_ROOM_BLEND, SyntheticCaptureConfig, camera_path
 from pipeline.core.depth import covisible_mask, load_depth
 
 

@@ -8,7 +8,7 @@ from pipeline.core.camera import PinholeCamera
 from pipeline.core.capture import Capture, View, write_capture_json
 from pipeline.core.config import ConfigError, build_config
 from pipeline.io.exr import write_view_exr
-from pipeline.runner.workspace import Workspace
+from pipeline.workspace.workspace import Workspace
 from pipeline.scr.buffer import cell_validity
 from pipeline.stages.train import novel_view_images
 

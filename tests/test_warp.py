@@ -32,7 +32,8 @@ def room(tmp_path_factory):
     pytest.importorskip("bpy")
     import cv2
 
-    from pipeline.blender.demo_room import SyntheticCaptureConfig, render_synthetic_capture
+    from pipeline.blender.demo_room import render_synthetic_capture
+    from pipeline.core.demo_capture import SyntheticCaptureConfig
 
     out = tmp_path_factory.mktemp("warp_room")
     cap = render_synthetic_capture(out, SyntheticCaptureConfig(n_mapping=24, n_query=4, width=160, height=120,

@@ -1,4 +1,4 @@
-"""One lock per workspace (pipeline.runner.workspace.WorkspaceLock): two real run.py
+"""One lock per workspace (pipeline.workspace.workspace.WorkspaceLock): two real run.py
 commands on one workspace never run two workers in one jobs/<stage> folder. A second command
 that asks for the same attaches to the first and waits for it; any other is refused with one
 line naming the holder and its pid; the lock of a killed holder is taken over.
@@ -16,8 +16,8 @@ import pytest
 
 from cli_helpers import PY, ROOT, run_cli, start_cli, tiny_redkitchen_toml
 from pipeline.core.errors import InputError, StageError
-from pipeline.runner.job import process_alive
-from pipeline.runner.workspace import LOCK_INFO_FILE, Workspace, WorkspaceLock, refuse_if_busy, sweep_temp_files
+from pipeline.workspace.job import process_alive
+from pipeline.workspace.workspace import LOCK_INFO_FILE, Workspace, WorkspaceLock, refuse_if_busy, sweep_temp_files
 
 
 def _cli(*args, timeout=600):
@@ -145,7 +145,7 @@ def test_lock_in_process_reentrant_and_refusal_names_the_holder(tmp_path):
     with WorkspaceLock(root, "outer", "r1"):
         with WorkspaceLock(root, "inner", "r2"):  # the same process: re-entrant
             pass
-        code = ("import sys; from pipeline.runner.workspace import WorkspaceLock\n"
+        code = ("import sys; from pipeline.workspace.workspace import WorkspaceLock\n"
                 f"WorkspaceLock({str(root)!r}, 'other', 'r9').__enter__()\n")
         proc = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode != 0 and f"busy: outer (pid {os.getpid()})" in proc.stderr, proc.stderr

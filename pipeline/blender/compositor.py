@@ -511,7 +511,7 @@ def summarise_exr(exr_path, python_preference: str = "") -> str:
             return inspect_exr(exr_path)
     import subprocess
 
-    from ..runner.job import find_job_python
+    from ..workspace.job import find_job_python
 
     root = Path(__file__).resolve().parents[2]
     python = find_job_python(python_preference, addon_dir=root, module="OpenEXR")

@@ -18,8 +18,8 @@ import socket
 from pathlib import Path
 from typing import Callable
 
-from ..runner import job as jobs
 from ..core.errors import InputError, PoIError, StageError
+from ..workspace import job as jobs
 
 POLL_INTERVAL_S = 1.0
 
@@ -126,7 +126,7 @@ def resume_scene_job(scene, slot, python_preference: str = "", block: bool | Non
         raise StageError("no job to resume")
     spec = jobs.read_json(Path(slot.workdir) / jobs.JOB_FILE) or {}
     if spec.get("kind") == "pipeline" and spec.get("params", {}).get("workspace"):
-        from ..runner.workspace import refuse_if_busy
+        from ..workspace.workspace import refuse_if_busy
 
         refuse_if_busy(spec["params"]["workspace"])  # the job would take the workspace's lock
     python = jobs.find_job_python(python_preference) if python_preference else None

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from ..core.capture import write_capture_json
 from ..core.errors import InputError
-from ..runner.workspace import Workspace, refuse_if_busy
 from ..stages.base import record_scene_stage
+from ..workspace.workspace import Workspace, refuse_if_busy
 
 IMAGE_DIR_PROP = "poi_image_dir"
 QUERY_KIND_PROP = "poi_view_kind"

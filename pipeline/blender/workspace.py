@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..runner.workspace import Workspace
+from ..workspace.workspace import Workspace
 
 
 RESULTS_PROP = "poi_results"  # scene property: JSON of the workspace's localisation results

@@ -226,6 +226,19 @@ def write_ply_arrays(path, g: GaussianArrays, normals: bool = True) -> Path:
 
 # ---------------------------------------------------------------- torch model
 
+def quat_to_rotmat(quats: "torch.Tensor") -> "torch.Tensor":
+    """(N, 4) wxyz quaternions (any norm) to (N, 3, 3) rotation matrices (differentiable)."""
+    import torch
+
+    q = quats / quats.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(-1, 3, 3)
+
+
 @dataclass
 class GaussianModel:
     """Trainable 3DGS parameters as torch tensors (raw, unconstrained values as in the file).

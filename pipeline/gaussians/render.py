@@ -1,13 +1,19 @@
 """Differentiable rendering of a :class:`~pipeline.gaussians.model.GaussianModel` at a COLMAP pinhole camera.
 
-``render(model, camera, R, t)`` returns torch tensors differentiable with respect to every
-Gaussian parameter, from one of two backends:
+``render(model, camera, R, t)`` is the one entry point (training, the render stage, previews): it
+returns torch tensors differentiable with respect to every Gaussian parameter, and ``meta``, the
+per-Gaussian screen-space data the densification strategy reads
+(:class:`pipeline.gaussians.strategy.DefaultStrategy`), from one of three backends:
 
-* ``"cpu"``: the project's own tile rasterizer (:mod:`pipeline.gaussians.render_cpu`), with projection and
-  SH evaluation below in plain torch (autograd);
+* ``"cpu"``: the project's fused numba kernels (:mod:`pipeline.gaussians.render_cpu`): projection,
+  SH and tile rasterization, forward and backward;
+* ``"torch"``: projection and SH in plain torch autograd, the same numba rasterizer
+  (:mod:`pipeline.gaussians.render_torch`); the same image to float rounding, slower; CPU
+  training uses it, tests use it as the reference;
 * ``"gsplat"``: ``gsplat.rasterization`` on CUDA (:mod:`pipeline.gaussians.render_gsplat`).
 
 ``"auto"`` picks gsplat when ``torch.cuda.is_available()`` and gsplat imports, else cpu.
+:data:`BACKENDS` are the config's choices (``gaussians.backend``, ``render.backend``).
 
 Conventions: pose ``x_cam = R x_world + t`` (OpenCV axes); pixel (i, j) has its centre at
 ``(j + 0.5, i + 0.5)``, so a point projecting to ``u = fx x/z + cx`` covers column ``floor(u)``.
@@ -39,109 +45,8 @@ from ..core.camera import PinholeCamera
 from .depth import DEPTH_ALPHA_MIN, normalise_depth  # noqa: F401 (re-exported)
 from .model import GaussianModel
 
-BACKENDS = ("auto", "cpu", "gsplat")
-EPS_2D = 0.3
-
-_SH_C0 = 0.28209479177387814
-_SH_C1 = 0.4886025119029199
-_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-_SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
-
-
-def eval_sh(degree: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-    """Real spherical harmonics (3DGS basis and signs) of ``sh`` (N,K,3) along unit ``dirs`` (N,3)."""
-    out = _SH_C0 * sh[:, 0]
-    if degree < 1:
-        return out
-    x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-    out = out - _SH_C1 * y * sh[:, 1] + _SH_C1 * z * sh[:, 2] - _SH_C1 * x * sh[:, 3]
-    if degree < 2:
-        return out
-    xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-    out = (out + _SH_C2[0] * xy * sh[:, 4] + _SH_C2[1] * yz * sh[:, 5] + _SH_C2[2] * (2 * zz - xx - yy) * sh[:, 6]
-           + _SH_C2[3] * xz * sh[:, 7] + _SH_C2[4] * (xx - yy) * sh[:, 8])
-    if degree < 3:
-        return out
-    return (out + _SH_C3[0] * y * (3 * xx - yy) * sh[:, 9] + _SH_C3[1] * xy * z * sh[:, 10]
-            + _SH_C3[2] * y * (4 * zz - xx - yy) * sh[:, 11] + _SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
-            + _SH_C3[4] * x * (4 * zz - xx - yy) * sh[:, 13] + _SH_C3[5] * z * (xx - yy) * sh[:, 14]
-            + _SH_C3[6] * x * (xx - 3 * yy) * sh[:, 15])
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """(N,4) wxyz (any norm) -> (N,3,3) rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(-1, 3, 3)
-
-
-def _pose_tensors(R, t, dtype, device):
-    R = torch.as_tensor(np.asarray(R, dtype=np.float64), dtype=dtype, device=device).reshape(3, 3)
-    t = torch.as_tensor(np.asarray(t, dtype=np.float64), dtype=dtype, device=device).reshape(3)
-    return R, t
-
-
-def project_gaussians(model: GaussianModel, camera: PinholeCamera, R, t, *, near: float = 0.01,
-                      far: float = 1e10, sh_degree: int | None = None) -> dict:
-    """Project the Gaussians visible in ``camera`` (differentiable, plain torch).
-
-    Returns ``index`` (M,) of the visible Gaussians and, for them, ``means2d`` (M,2), ``conics``
-    (M,3), ``colors`` (M,3), ``opacities`` (M,), ``depths`` (M,) camera z and ``extents`` (M,2)
-    the pixel half-widths of their alpha >= 1/255 support.
-    """
-    from .render_cpu import support_extent
-
-    dt, dev = model.means.dtype, model.means.device
-    Rt, tt = _pose_tensors(R, t, dt, dev)
-    W, H = int(camera.width), int(camera.height)
-    fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
-    with torch.no_grad():
-        z_all = model.means @ Rt[2] + tt[2]
-        keep = (z_all > near) & (z_all < far)
-        index = torch.nonzero(keep).squeeze(1)
-    means = model.means[index]
-    p = means @ Rt.T + tt
-    x, y, z = p.unbind(-1)
-    # EWA: Sigma_2d = T T^T + eps I with T = J R R_q S (2x3 per Gaussian); written with broadcasting
-    # instead of batched 3x3 matmuls, whose CPU backward is slow for 1e5 tiny matrices.
-    tan_x, tan_y = 0.5 * W / fx, 0.5 * H / fy
-    lim_xp, lim_xn = (W - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x
-    lim_yp, lim_yn = (H - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
-    xc = torch.clamp(x / z, -lim_xn, lim_xp)
-    yc = torch.clamp(y / z, -lim_yn, lim_yp)
-    inv_z = (1.0 / z)[:, None]
-    JR0 = inv_z * (fx * Rt[0] - (fx * xc)[:, None] * Rt[2])  # (M,3): row 0 of J @ R
-    JR1 = inv_z * (fy * Rt[1] - (fy * yc)[:, None] * Rt[2])
-    rot = quat_to_rotmat(model.quats[index])
-    scales = torch.exp(model.log_scales[index])
-    T0 = (JR0[:, :, None] * rot).sum(dim=1) * scales
-    T1 = (JR1[:, :, None] * rot).sum(dim=1) * scales
-    a = (T0 * T0).sum(-1) + EPS_2D
-    b = (T0 * T1).sum(-1)
-    c = (T1 * T1).sum(-1) + EPS_2D
-    det = a * c - b * b
-    conics = torch.stack([c / det, -b / det, a / det], dim=-1)
-    means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], dim=-1)
-    opacities = torch.sigmoid(model.opacity_logits[index])
-    degree = model.sh_degree if sh_degree is None else min(int(sh_degree), model.sh_degree)
-    K = (degree + 1) ** 2
-    centre = -Rt.T @ tt
-    dirs = means - centre
-    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    colors = torch.clamp_min(eval_sh(degree, model.sh[index, :K], dirs) + 0.5, 0.0)
-    with torch.no_grad():
-        ex, ey = support_extent(a, c, opacities)
-        u, v = means2d[:, 0], means2d[:, 1]
-        on = (det > 0) & (ex > 0) & (u + ex > 0) & (u - ex < W) & (v + ey > 0) & (v - ey < H)
-        on &= torch.isfinite(u) & torch.isfinite(v)
-        sel = torch.nonzero(on).squeeze(1)
-    return dict(index=index[sel], means2d=means2d[sel], conics=conics[sel], colors=colors[sel],
-                opacities=opacities[sel], depths=z[sel], extents=torch.stack([ex, ey], -1)[sel])
+BACKENDS = ("auto", "cpu", "gsplat")  # the config's choices
+RENDER_BACKENDS = BACKENDS + ("torch",)  # what render() accepts
 
 
 def gsplat_available() -> bool:
@@ -155,8 +60,8 @@ def gsplat_available() -> bool:
 
 
 def choose_backend(backend: str = "auto") -> str:
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
+    if backend not in RENDER_BACKENDS:
+        raise ValueError(f"backend must be one of {RENDER_BACKENDS}, not {backend!r}")
     if backend == "auto":
         return "gsplat" if gsplat_available() else "cpu"
     return backend
@@ -172,59 +77,39 @@ def _as_background(background, dtype, device) -> torch.Tensor:
 
 
 def render(model: GaussianModel, camera: PinholeCamera, R, t, *, backend: str = "auto", background=(0.0, 0.0, 0.0),
-           near: float = 0.01, sh_degree: int | None = None, return_median_depth: bool = False,
-           means2d_probe: torch.Tensor | None = None) -> dict:
+           near: float = 0.01, sh_degree: int | None = None, return_median_depth: bool = False) -> dict:
     """Render ``model`` seen by ``camera`` at world-to-camera pose ``(R, t)``.
 
     Returns ``rgb`` (H,W,3) with ``background`` composited behind, ``alpha`` (H,W), ``depth``
-    (H,W) expected metric camera z (see module doc), ``backend`` (the one used), and with
-    ``return_median_depth`` also ``median_depth`` (H,W). Tensors on the model's device and dtype.
-    The cpu backend also returns, per Gaussian and without gradient, ``visible`` (N,) bool,
-    ``means2d`` (N,2) pixel positions and ``radii`` (N,) support half-widths in px.
-    ``means2d_probe`` (cpu backend): an (N,2) zero tensor with ``requires_grad``; after
-    ``backward`` its ``.grad`` is dL/d(means2d) (the 3DGS densification statistic).
+    (H,W) expected metric camera z (see module doc), ``backend`` (the one used), with
+    ``return_median_depth`` also ``median_depth`` (H,W); tensors on the model's device and dtype.
+    ``meta`` (every backend): ``means2d`` the projected centres (px; after ``retain_grad`` where it
+    is not a leaf, and ``backward``, its ``.grad`` is dL/d(means2d), the densification statistic),
+    ``radii`` (M,) screen radii in px (0: not visible), ``gaussian_ids`` (M,) the model index of
+    each row (None: one row per Gaussian, in order), ``width``, ``height``.
     """
     name = choose_backend(backend)
     bg = _as_background(background, model.means.dtype, model.means.device)
     if name == "gsplat":
         from .render_gsplat import render_gsplat
 
-        if means2d_probe is not None:
-            raise ValueError("means2d_probe is for the cpu backend; gsplat exposes means2d in its own meta")
-
         out = render_gsplat(model, camera, R, t, background=bg, near=near, sh_degree=sh_degree)
-        if return_median_depth:
+        if return_median_depth:  # gsplat has no median depth: the CPU kernel's, without gradient
+            from .render_cpu import render_fused
+
             with torch.no_grad():
-                out["median_depth"] = _render_cpu(model.detach().to("cpu"), camera, R, t, bg.cpu(), near, sh_degree,
-                                                  True)["median_depth"].to(model.device)
+                out["median_depth"] = render_fused(model.detach().to("cpu"), camera, R, t, bg.cpu(), near=near,
+                                                   sh_degree=sh_degree, want_median=True)["median_depth"].to(model.device)
+    elif name == "torch":
+        from .render_torch import render_torch
+
+        out = render_torch(model, camera, R, t, bg, near=near, sh_degree=sh_degree, want_median=return_median_depth)
     else:
-        out = _render_cpu(model, camera, R, t, bg, near, sh_degree, return_median_depth, means2d_probe)
+        from .render_cpu import render_fused
+
+        out = render_fused(model, camera, R, t, bg, near=near, sh_degree=sh_degree, want_median=return_median_depth)
     out["backend"] = name
     return out
-
-
-def _render_cpu(model, camera, R, t, bg, near, sh_degree, want_median, means2d_probe=None) -> dict:
-    from .render_cpu import render_fused
-
-    rgb, alpha, depth_sum, median, visible, means2d, radii = render_fused(
-        model, camera, R, t, bg, near=near, sh_degree=sh_degree, want_median=want_median, means2d_probe=means2d_probe)
-    out = dict(rgb=rgb, alpha=alpha, depth=normalise_depth(depth_sum, alpha), visible=visible, means2d=means2d,
-               radii=radii)
-    if want_median:
-        out["median_depth"] = median
-    return out
-
-
-def render_reference(model: GaussianModel, camera: PinholeCamera, R, t, *, background=(0.0, 0.0, 0.0),
-                     near: float = 0.01, sh_degree: int | None = None) -> dict:
-    """The same image with projection and SH in plain torch autograd (slower; a cross-check)."""
-    from .render_cpu import rasterize
-
-    bg = _as_background(background, model.means.dtype, model.means.device)
-    proj = project_gaussians(model, camera, R, t, near=near, sh_degree=sh_degree)
-    rgb, alpha, depth_sum, _ = rasterize(proj["means2d"], proj["conics"], proj["colors"], proj["opacities"],
-                                         proj["depths"], bg, proj["extents"], camera.width, camera.height)
-    return dict(rgb=rgb, alpha=alpha, depth=normalise_depth(depth_sum, alpha))
 
 
 # ---------------------------------------------------------------- job entry point (preview renders)

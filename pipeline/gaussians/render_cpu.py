@@ -621,7 +621,7 @@ def _bin_valid(mx, my, ex, ey, depth, valid, width, height, tile):
 
 class _RenderCPU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, log_scales, logits, sh, background, probe, K, cam, Rw, tw, near, far, want_median):
+    def forward(ctx, means, quats, log_scales, logits, sh, background, means2d, K, cam, Rw, tw, near, far, want_median):
         dev, dt = means.device, means.dtype
         fx, fy, cx, cy, W, H = cam
         npdt = np.float64 if dt == torch.float64 else np.float32
@@ -641,9 +641,9 @@ class _RenderCPU(torch.autograd.Function):
         offsets, ids, n_visit = _compact_lists(offsets, ids, n_visit, int(W), int(H), TILE)
         rast_args = rast_args[:10] + (offsets, ids) + rast_args[12:]
         ctx.saved = (proj_args, rast_args, valid, conic, opac, color, t_final, n_visit, ids, sh.shape[1])
-        ctx.probe_shape = None if probe is None else tuple(probe.shape)
+        ctx.want_means2d = means2d is not None  # the leaf that receives dL/d(means2d)
         to = lambda a: torch.from_numpy(a).to(device=dev)  # noqa: E731
-        extras = [to(median), to(valid), to(m2d), to(np.maximum(ex, ey))]
+        extras = [to(median), to(m2d), to(np.maximum(ex, ey))]  # ext is 0 for Gaussians not visible
         for e in extras:
             ctx.mark_non_differentiable(e)
         return (to(rgb), to(1.0 - t_final), to(depth_sum), *extras)
@@ -666,26 +666,41 @@ class _RenderCPU(torch.autograd.Function):
             g_sh = np.concatenate([g_sh, np.zeros((N, K_full - K, 3), g_sh.dtype)], axis=1)
         to = lambda a: torch.from_numpy(a).to(device=dev, dtype=dt)  # noqa: E731
         g_bg = (g_rgb * torch.from_numpy(t_final).to(dev)[..., None]).sum(dim=(0, 1))
-        g_probe = to(g_m2d) if ctx.probe_shape is not None else None
-        return (to(g_means), to(g_quats), to(g_ls), to(g_logit), to(g_sh), g_bg, g_probe,
+        g_means2d = to(g_m2d) if ctx.want_means2d else None
+        return (to(g_means), to(g_quats), to(g_ls), to(g_logit), to(g_sh), g_bg, g_means2d,
                 None, None, None, None, None, None, None)
 
 
-def render_fused(model, camera, R, t, background, *, near=0.01, far=1e10, sh_degree=None, want_median=False,
-                 means2d_probe=None):
+def render_fused(model, camera, R, t, background, *, near=0.01, far=1e10, sh_degree=None, want_median=False) -> dict:
     """CPU render with projection, SH and rasterization in numba (forward and backward).
 
-    Returns ``(rgb, alpha, depth_sum, median_depth, visible, means2d, radii)``; the first four as
-    in :func:`rasterize`; ``visible`` (N,) bool, ``means2d`` (N,2) and ``radii`` (N,) (larger
-    support half-width in px) for every Gaussian (zeros where not visible), without gradient.
-    ``means2d_probe``: an optional (N,2) zero tensor requiring grad; after ``backward`` its
-    ``.grad`` holds dL/d(means2d), the screen-space gradient used for densification.
+    Returns ``rgb``, ``alpha``, ``depth`` (normalised, :mod:`pipeline.gaussians.depth`), with
+    ``want_median`` ``median_depth``, and ``meta``: ``means2d`` (N,2) pixel positions of every
+    Gaussian (zeros where not visible), ``radii`` (N,) the larger support half-width in px (0 where
+    not visible), ``gaussian_ids`` None (one row per Gaussian). When the model needs gradients,
+    ``means2d`` is a leaf that the kernel's backward gives dL/d(means2d) (its ``.grad``): the
+    projection is fused, so the screen-space gradient has no intermediate tensor to hold it.
     """
+    from .depth import normalise_depth
+
     degree = model.sh_degree if sh_degree is None else min(int(sh_degree), model.sh_degree)
     K = (degree + 1) ** 2
     cam = (camera.fx, camera.fy, camera.cx, camera.cy, int(camera.width), int(camera.height))
     Rw = np.asarray(R, dtype=np.float64).reshape(3, 3)
     tw = np.asarray(t, dtype=np.float64).reshape(3)
     bg = background.to(model.means.dtype)
-    return _RenderCPU.apply(model.means, model.quats, model.log_scales, model.opacity_logits, model.sh, bg,
-                            means2d_probe, K, cam, Rw, tw, float(near), float(far), bool(want_median))
+    inputs = (model.means, model.quats, model.log_scales, model.opacity_logits, model.sh)
+    leaf = None
+    if torch.is_grad_enabled() and any(x.requires_grad for x in inputs):
+        leaf = torch.zeros(len(model.means), 2, dtype=model.means.dtype, device=model.means.device, requires_grad=True)
+    rgb, alpha, depth_sum, median, m2d, radii = _RenderCPU.apply(*inputs, bg, leaf, K, cam, Rw, tw, float(near),
+                                                                 float(far), bool(want_median))
+    if leaf is not None:
+        with torch.no_grad():
+            leaf.copy_(m2d)  # values for readers; the Function does not save the leaf, so this is safe
+    meta = dict(means2d=m2d if leaf is None else leaf, radii=radii, gaussian_ids=None, width=int(camera.width),
+                height=int(camera.height))
+    out = dict(rgb=rgb, alpha=alpha, depth=normalise_depth(depth_sum, alpha), meta=meta)
+    if want_median:
+        out["median_depth"] = median
+    return out

@@ -4,6 +4,8 @@ gsplat shares the conventions of :mod:`pipeline.gaussians.render`: pixel centres
 COLMAP ``K`` is passed unchanged), world-to-camera ``viewmats``, eps2d 0.3, SH towards the camera
 centre with +0.5 and clamp at 0, alpha threshold 1/255 and cap 0.99 ("classic" mode).
 Depth is requested accumulated (``RGB+D``) and normalised here exactly as the CPU backend does.
+gsplat's own ``meta`` gives the densification statistics: ``means2d`` (its 2D means, whose
+``.grad`` after ``retain_grad`` and ``backward`` is the screen-space gradient) and ``radii``.
 gsplat compiles its CUDA code on first use; it needs a CUDA device.
 """
 from __future__ import annotations
@@ -34,7 +36,7 @@ def render_gsplat(model: GaussianModel, camera: PinholeCamera, R, t, *, backgrou
     viewmat[:3, 3] = torch.as_tensor(np.asarray(t, dtype=np.float64).reshape(3), dtype=dt, device=dev)
     K = torch.as_tensor(camera.K, dtype=dt, device=dev)
     degree = model.sh_degree if sh_degree is None else min(int(sh_degree), model.sh_degree)
-    colors, alphas, _meta = rasterization(
+    colors, alphas, info = rasterization(
         means=model.means,
         quats=model.quats,  # gsplat normalises quaternions itself
         scales=torch.exp(model.log_scales),
@@ -56,4 +58,10 @@ def render_gsplat(model: GaussianModel, camera: PinholeCamera, R, t, *, backgrou
     )
     colors, alpha = colors[0], alphas[0, ..., 0]
     rgb = colors[..., :3] + (1.0 - alpha)[..., None] * background.to(device=dev, dtype=dt)
-    return dict(rgb=rgb, alpha=alpha, depth=normalise_depth(colors[..., 3], alpha))
+    radii = info["radii"][0]
+    if radii.dim() == 2:  # gsplat >= 1.5 reports (x, y) radii per Gaussian
+        radii = radii.max(dim=-1).values
+    # means2d stays gsplat's (1, N, 2) tensor: only that one is in the graph (a view of it gets no grad)
+    meta = dict(means2d=info["means2d"], radii=radii.float(), gaussian_ids=None, width=int(camera.width),
+                height=int(camera.height))
+    return dict(rgb=rgb, alpha=alpha, depth=normalise_depth(colors[..., 3], alpha), meta=meta)

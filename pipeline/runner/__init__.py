@@ -1,1 +1,2 @@
-"""bpy-free orchestration: workspace, background jobs, command line, report, ablation, benchmark."""
+"""bpy-free entry points: the command line, a background job's process, batch and ablation (local and Ray
+engines), comparison, benchmark."""

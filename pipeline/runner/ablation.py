@@ -13,15 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import write_json_atomic
 from ..core.config import deep_merge, with_threads
 from ..core.errors import StageError
 from ..stages import evaluate as evaluate_stage
+from ..scr.base_fork import BaseFork, forks_to_base
 from ..stages import run_pipeline
 from ..stages import train as train_stage
 from ..stages.base import StageContext
-from .compare import fork_spec, forks_to_base
+from ..workspace.workspace import Workspace, fingerprint
 from .engine import LocalEngine, ProgressFile, Task, task_resources
-from .workspace import Workspace, fingerprint, write_json_atomic
 
 
 class _PrintReporter:
@@ -87,10 +88,10 @@ def ablation_tasks(ws: Workspace, cfg: dict, modes, seeds, threads: int | None =
     runs in the order base, poi, por (it needs poi's kept count of the same seed: asked for alone, por
     brings poi with it), poa, poi_3dgs.
     With base and a poi run that holds the novel pixels until its gate, poi runs first and hands
-    base its state at the gate (:class:`pipeline.scr.train.BaseFork`): base waits for poi of its
+    base its state at the gate (:class:`pipeline.scr.base_fork.BaseFork`): base waits for poi of its
     seed and trains only the part after the gate, with the figures of a base run from the start.
     ``threads``: see :func:`run_ablation` (a task then asks its engine for that many CPUs)."""
-    fork = "poi" in modes and forks_to_base(_run_config(cfg, "poi", 0, None), modes)
+    fork = "poi" in modes and forks_to_base(_run_config(cfg, "poi", 0, None)["scr"], modes)
     if "por" in modes and "poi" not in modes:  # por keeps as many novel pixels as poi of its seed
         print("[ablation] por keeps as many random novel pixels as poi of the same seed keeps: poi runs too "
               "(a stored poi_s<seed> result for these settings is reused)", flush=True)
@@ -150,7 +151,8 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = No
     print(f"[ablation] {name}", flush=True)
     reporter = _PrintReporter(sub.root, name)
     # base_s<seed> resumes from the checkpoint this run leaves in its scr/ at the gate
-    fork = fork_spec(_sub_workspace(ws, f"base_s{seed}"), None) if fork_base else None
+    base = _sub_workspace(ws, f"base_s{seed}") if fork_base else None
+    fork = BaseFork.into(base.root, base.scr_dir).spec() if fork_base else None
     ctx = StageContext(sub, with_threads(run_cfg, threads), log=reporter.log, reporter=reporter, scr_fork=fork)
     reporter.status.start("train")
     train = train_stage.job(ctx)

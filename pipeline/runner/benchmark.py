@@ -13,9 +13,10 @@ import shutil
 import time
 from pathlib import Path
 
+from ..core.atomic import write_json_atomic
 from ..core.config import build_config, deep_merge
 from ..stages import run_pipeline
-from .workspace import Workspace, write_json_atomic
+from ..workspace.workspace import Workspace
 
 
 def machine_description() -> dict:

@@ -137,7 +137,7 @@ def carried_settings(cfg: dict, without_workspace: dict, prefix: str = "") -> li
 
 
 def print_outputs(ws_root: Path) -> None:
-    from .workspace import Workspace
+    from ..workspace.workspace import Workspace
 
     ws = Workspace(ws_root)
     print("\nOutputs:")
@@ -152,7 +152,7 @@ def print_outputs(ws_root: Path) -> None:
 def cmd_status(args) -> int:
     """Every stage in pipeline order: its last run, and whether it is current (else why not)."""
     from ..stages import stage_status
-    from .workspace import Workspace
+    from ..workspace.workspace import Workspace
 
     ws = Workspace(args.workspace, create=False)  # status only reads: a missing folder is an error, not made
     m = ws.read_manifest()
@@ -193,7 +193,7 @@ def run_batch_scene(name: str, workspace: str, cfg: dict, force: bool = False, n
 
 def cmd_batch(args) -> int:
     from .engine import Task, task_resources
-    from .report import write_batch_table
+    from ..stages.report_writer import write_batch_table
 
     spec_path = Path(args.scenes)
     try:
@@ -246,7 +246,7 @@ def ray_driver_in_job_python(argv: list[str] | None = None) -> int:
     import os
     import subprocess
 
-    from .job import find_job_python
+    from ..workspace.job import find_job_python
 
     try:
         python = find_job_python(module="ray")
@@ -258,7 +258,10 @@ def ray_driver_in_job_python(argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ..blender.adapters import install as install_blender_adapters
+
     args = build_parser().parse_args(script_args(argv))
+    install_blender_adapters()  # the demo room's render (capture stage) and the .blend (report stage)
     try:
         return _dispatch(args, argv)
     except PoIError as exc:  # ConfigError included: one line, no traceback

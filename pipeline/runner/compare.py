@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 from ..core.config import deep_merge, schema_default
+from ..scr.base_fork import BaseFork, forks_to_base
 from ..stages import STAGE_NAMES, run_pipeline, run_request
-from .report import COMPARE_DIR, SHARED_STAGES
-from .workspace import Workspace
+from ..stages.report_writer import COMPARE_DIR, SHARED_STAGES
+from ..workspace.workspace import Workspace
 
 SHARED_FOLDERS = ("capture", "gaussians", "novel")
 SCR_STAGES = ("train", "evaluate")  # what each compared mode runs for itself
-FORK_SIGNAL = "fork.json"  # in compare/base/: written by the poi run when base may start (scr.train.BaseFork)
 
 
 def comparison_workspace(ws: Workspace, mode: str) -> Workspace:
@@ -77,7 +77,7 @@ def run_with_comparison(workspace, cfg: dict, modes=("base",), *, force: bool = 
 
     With ``base`` among the modes and a poi run that holds its novel pixels until the gate (the
     demo), the two are the same computation up to the gate: the poi run trains that part alone
-    with every thread and hands base its state there (:class:`pipeline.scr.train.BaseFork`); base
+    with every thread and hands base its state there (:class:`pipeline.scr.base_fork.BaseFork`); base
     then resumes from it beside the rest of the poi run, each with its share. Base's result is
     the one it would reach on its own (tested bit for bit at equal threads)."""
     # One hold of the workspace's lock for the whole command (the runs inside re-enter it), so that
@@ -94,7 +94,7 @@ def _run_with_comparison(workspace, cfg: dict, modes, force: bool, parallel: boo
     if parallel and others:
         threads = max(1, int(cfg["scr"].get("threads", schema_default("scr.threads"))))
         share = max(1, threads // (1 + len(others)))
-        if forks_to_base(cfg, others):
+        if forks_to_base(cfg.get("scr"), others):
             ran = _fork_then_side_by_side(workspace, cfg, others, force, threads, share)
         else:
             _, ran = _side_by_side(
@@ -106,33 +106,21 @@ def _run_with_comparison(workspace, cfg: dict, modes, force: bool, parallel: boo
     run_pipeline(workspace, cfg, ["report"], force=force or bool(ran))
 
 
-def fork_spec(base: Workspace, threads_after: int | None) -> dict:
-    """The train job's ``scr_fork`` (:class:`pipeline.scr.train.BaseFork`) that leaves base's checkpoint
-    and buffer in ``base``'s scr/ folder and its signal in ``base``/fork.json."""
-    return {"workdir": str(base.scr_dir), "signal": str(base.root / FORK_SIGNAL), "threads_after": threads_after}
-
-
-def forks_to_base(cfg: dict, others) -> bool:
-    """Whether the workspace's own run can hand ``base`` (one of ``others``) its state at the gate."""
-    scr = cfg.get("scr") or {}
-    return ("base" in others and scr.get("mode", schema_default("scr.mode")) == "poi"
-            and bool(scr.get("hold_novel_until_gate", schema_default("scr.hold_novel_until_gate"))))
-
-
 def _fork_then_side_by_side(workspace, cfg: dict, others, force: bool, threads: int, share: int) -> list[str]:
     """The own (poi) SCR stages with every thread until the poi run's gate, then the other modes
     beside the rest of it, each with ``share`` threads; returns the modes that ran. Base starts when
     the poi run has forked (or said why it cannot), or when the own stages have ended (their train
     stage current, or failed)."""
     sub = comparison_workspace(Workspace(workspace), "base")
-    fork = fork_spec(sub, share)
-    signal = Path(fork["signal"])
+    fork = BaseFork.into(sub.root, sub.scr_dir, share)  # base's checkpoint and buffer in its scr/, its fork.json
+    signal = fork.signal
     signal.unlink(missing_ok=True)
     own_done = threading.Event()
 
     def own():
         try:
-            return run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=threads, scr_fork=fork)
+            return run_pipeline(workspace, cfg, list(SCR_STAGES), force=force, job_threads=threads,
+                                scr_fork=fork.spec())
         finally:
             own_done.set()
 

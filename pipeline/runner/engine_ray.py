@@ -118,7 +118,7 @@ def fence_lost_jobs(workspace, lost_host: str) -> list[str]:
     node that left the cluster, on another machine: their process cannot be checked from here)
     as failed, so that the retried stage resumes them from their checkpoint instead of waiting
     for them. Returns the job folders marked."""
-    from .job import STATUS_FILE, read_status, write_json_atomic as write_job_json
+    from ..workspace.job import STATUS_FILE, read_status, write_job_json
 
     marked = []
     for status_file in sorted(Path(workspace).glob(f"jobs/*/{STATUS_FILE}")):
@@ -137,7 +137,11 @@ def fence_lost_jobs(workspace, lost_host: str) -> list[str]:
 
 def execute(spec: dict, *need_values):
     """The Ray task: check the shared folder, record the attempt, run the task function with the
-    driver's thread settings and working folder, output to the task's log."""
+    driver's thread settings and working folder (the stages given the Blender adapters, as the command
+    line gives them), output to the task's log."""
+    from ..blender.adapters import install as install_blender_adapters
+
+    install_blender_adapters()
     folder = Path(spec["folder"])
     node = _node()
     try:
@@ -378,7 +382,7 @@ class RayEngine:
     def _show(self, tasks: dict, folder: Path, seen: dict, finished: set) -> None:
         """Print what changed: a task started (or restarted after a lost attempt), and every
         ``progress_every_s`` (or on a new stage) the stage, iteration and ETA of each running task."""
-        from .job import format_duration
+        from ..workspace.job import format_duration
 
         now = time.monotonic()
         for name, t in tasks.items():

@@ -1,7 +1,9 @@
 """Entry point of a background job process: ``python pipeline/runner/job_worker.py WORKDIR``.
 
 Also runs as ``python -m pipeline.runner.job_worker WORKDIR``. Reads ``WORKDIR/job.json``, runs the
-registered job kind with a :class:`pipeline.runner.job.JobReporter`, and writes the final status
+registered job kind (:data:`pipeline.workspace.job.JOB_KINDS`, imported here: every module it names
+ranks below this entry point) with a :class:`pipeline.workspace.job.JobReporter`, hands the stages the
+Blender adapters (:func:`pipeline.blender.adapters.install`), and writes the final status
 (``finished``, ``cancelled`` or ``failed`` with the traceback). SIGTERM asks the job to stop at
 its next ``should_stop()`` check; a second SIGTERM ends the process.
 """
@@ -13,6 +15,7 @@ import signal
 import sys
 import traceback
 from pathlib import Path
+from typing import Callable
 
 
 def _die_with_launcher() -> None:
@@ -30,15 +33,32 @@ def _die_with_launcher() -> None:
         os._exit(1)
 
 
-def _job_module():
-    if __package__:
-        return importlib.import_module(".job", __package__)
-    # Run as a script: import the package that holds this file (pipeline/runner) under its folder
-    # names, and keep the folder itself off sys.path so that its modules cannot shadow top-level ones.
+def _as_package_module():
+    """Run as a script: this very file imported as a module of the package that holds it
+    (pipeline/runner, under its folder names), so that its relative imports work; the folder itself
+    is kept off sys.path so that its modules cannot shadow top-level ones."""
     package_dir = Path(__file__).resolve().parent
     sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != package_dir]
     sys.path.insert(0, str(package_dir.parent.parent))
-    return importlib.import_module(f"{package_dir.parent.name}.{package_dir.name}.job")
+    return importlib.import_module(f"{package_dir.parent.name}.{package_dir.name}.{Path(__file__).stem}")
+
+
+def resolve_job_kind(kind: str) -> Callable:
+    """The ``run_job`` function registered for ``kind`` (imports its module)."""
+    from ..core.errors import StageError
+    from ..workspace.job import JOB_KINDS
+
+    target = JOB_KINDS.get(kind)
+    if target is None:
+        raise StageError(f"unknown job kind {kind!r}; known kinds: {', '.join(sorted(JOB_KINDS))}")
+    module_name, _, func_name = target.partition(":")
+    if module_name == "pipeline" or module_name.startswith("pipeline."):
+        module_name = __package__.rpartition(".")[0] + module_name[len("pipeline"):]
+    module = importlib.import_module(module_name)
+    try:
+        return getattr(module, func_name)
+    except AttributeError:
+        raise StageError(f"job kind {kind!r}: {module_name} has no function {func_name}") from None
 
 
 def main(argv=None) -> int:
@@ -47,7 +67,10 @@ def main(argv=None) -> int:
         print("usage: job_worker.py WORKDIR", file=sys.stderr)
         return 2
     _die_with_launcher()
-    job = _job_module()
+    from ..blender.adapters import install as install_blender_adapters
+    from ..workspace import job
+
+    install_blender_adapters()
     workdir = Path(argv[0]).resolve()
     spec = job.read_json(workdir / job.JOB_FILE)
     if spec is None:
@@ -65,7 +88,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, on_sigterm)
     reporter.start()
     try:
-        run_job = job.resolve_job_kind(spec["kind"])
+        run_job = resolve_job_kind(spec["kind"])
         result = run_job(spec.get("params", {}), reporter)
     except SystemExit as exc:
         if not reporter.should_stop():
@@ -85,4 +108,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main() if __package__ else _as_package_module().main())

@@ -1,11 +1,14 @@
 """The PoI filter: progressive rejection of inconsistent novel-view pixels (bpy-free, torch).
 
-All novel buffer entries start in the PoI set. After ``warmup`` iterations, every novel entry seen
-in a batch whose prediction fails the gate ``G = valid and reprojection error < tau`` (error
-under its own novel camera, in working-resolution pixels) leaves the set for good. ``tau`` is
-``tau_r``, or (``scr.tau_r_quantile``) the larger of ``tau_r`` and a quantile of the mapping
-pixels' errors at that iteration, so a novel pixel is judged against what the mapping pixels achieve. Mapping
-entries are never filtered. Modes (``MODES``):
+All novel buffer entries start in the PoI set. The filter owns its gate: :meth:`PoIFilter.step`,
+called once per training iteration with the batch's reprojection errors, keeps a running average
+of the mapping pixels' median error (and of a quantile of it), opens the gate at the first
+iteration from ``earliest`` on at which that median is under the threshold (at ``latest`` in any
+case), and from then on every novel entry seen in a batch whose prediction fails
+``G = valid and reprojection error < tau`` (error under its own novel camera, in working-resolution
+pixels) leaves the set for good. ``tau`` is ``tau_r``, or (``tau_quantile``, ``scr.tau_r_quantile``)
+the larger of ``tau_r`` and that quantile of the mapping pixels' errors, so a novel pixel is judged
+against what the mapping pixels achieve. Mapping entries are never filtered. Modes (``MODES``):
 
 * ``base``: novel entries never train;  * ``poa``: all novel entries train, no filter;
 * ``por``: a random subset of novel entries of a given count trains (the count PoI kept);
@@ -25,12 +28,28 @@ from ..core.errors import InputError
 MODES = ("base", "poa", "por", "poi")
 
 
+def _running(average: float, value: float) -> float:
+    """Running average over batches (0.9 / 0.1), started by the first value."""
+    return value if not np.isfinite(average) else 0.9 * average + 0.1 * value
+
+
 class PoIFilter:
-    def __init__(self, is_novel: torch.Tensor, mode: str = "poi", tau_r: float = 10.0, warmup: int = 0,
-                 por_count: int | None = None, seed: int = 0, hold_until_gate: bool = False):
+    """``earliest`` / ``latest``: the iterations between which the gate opens (``latest`` None: at
+    ``earliest``, whatever the mapping error); ``gate_at``: the iteration it opened (None while shut;
+    only poi opens it)."""
+
+    def __init__(self, is_novel: torch.Tensor, mode: str = "poi", tau_r: float = 10.0, earliest: int = 0,
+                 por_count: int | None = None, seed: int = 0, hold_until_gate: bool = False,
+                 latest: int | None = None, tau_quantile: float | None = None):
         if mode not in MODES:
             raise InputError("mode", f"unknown mode {mode!r}; choose one of {MODES}")
-        self.mode, self.tau_r, self.warmup = mode, float(tau_r), int(warmup)
+        self.mode, self.tau_r = mode, float(tau_r)
+        self.earliest = int(earliest)
+        self.latest = max(self.earliest, int(latest)) if latest is not None else self.earliest
+        self.tau_quantile = None if tau_quantile is None else float(tau_quantile)
+        self.gate_at: int | None = None
+        self.mapping_median = float("inf")  # running average of the batches' median mapping error (px)
+        self.mapping_quantile = float("inf")  # ... and of their tau_quantile quantile
         self.hold_until_gate = bool(hold_until_gate) and mode == "poi"
         self.is_novel = is_novel.bool()
         n_novel = int(self.is_novel.sum())
@@ -56,9 +75,18 @@ class PoIFilter:
     def filtering(self) -> bool:
         return self.mode == "poi"
 
+    def is_open(self, iteration: int) -> bool:
+        """Whether the gate judges novel pixels at ``iteration`` (it opened there or before)."""
+        return self.gate_at is not None and iteration >= self.gate_at
+
+    @property
+    def threshold(self) -> float:
+        """The gate's threshold now (px): ``tau_r``, or the larger of it and the mapping quantile."""
+        return self.tau_r if self.tau_quantile is None else max(self.tau_r, self.mapping_quantile)
+
     def active_indices(self, iteration: int) -> torch.Tensor:
         """Buffer indices that train at ``iteration``."""
-        if self.hold_until_gate and iteration < self.warmup:
+        if self.hold_until_gate and not self.is_open(iteration):
             if self._held is None:
                 self._held = torch.nonzero(self.active & ~self.is_novel).flatten()
             return self._held
@@ -66,11 +94,44 @@ class PoIFilter:
             self._indices = torch.nonzero(self.active).flatten()
         return self._indices
 
+    def step(self, iteration: int, batch: torch.Tensor, errors: torch.Tensor, valid: torch.Tensor,
+             log=None, agree=None) -> float:
+        """One training iteration's batch (buffer indices, their reprojection errors in px and
+        validity, on any device): follow the mapping pixels' error, open the gate when its rule says
+        so (``log(line)`` says so), and once open reject the failing novel entries. ``agree``
+        (distributed training): takes an int32 tensor and returns its minimum over the ranks, so
+        that all ranks open the gate at the same iteration and keep the same set. Returns the threshold of this iteration (px)."""
+        with torch.no_grad():
+            m_err = errors[~self.is_novel[batch].to(errors.device)]
+            if len(m_err):
+                self.mapping_median = _running(self.mapping_median, float(m_err.median()))
+                if self.tau_quantile is not None:
+                    self.mapping_quantile = _running(self.mapping_quantile,
+                                                     float(torch.quantile(m_err.float(), self.tau_quantile)))
+        tau = self.threshold
+        if self.filtering and self.gate_at is None and iteration >= self.earliest:
+            opens = self.mapping_median < tau or iteration >= self.latest
+            if agree is not None:  # each rank follows its own slice: open only when every rank says so
+                opens = bool(agree(torch.tensor([int(opens)], dtype=torch.int32))[0])
+            if opens:
+                self.gate_at = iteration
+            if opens and log is not None:
+                log(f"PoI gate opens at iteration {iteration}: mapping median error {self.mapping_median:.1f} px"
+                    + ("" if self.mapping_median < self.tau_r else
+                       f", still above tau_r = {self.tau_r:g} px (the head is undertrained: "
+                       "consider more iterations or a larger tau_r)"))
+        if self.filtering and self.is_open(iteration):
+            self.update(batch, errors.cpu(), valid.cpu(), iteration, tau)
+            if agree is not None:
+                self.merge(agree(self.active.to(torch.int32)).bool(), iteration)
+        return tau
+
     def update(self, batch: torch.Tensor, errors: torch.Tensor, valid: torch.Tensor, iteration: int,
                tau: float | None = None) -> int:
-        """Apply the gate to a batch (buffer indices) with threshold ``tau`` (px; default ``tau_r``);
-        returns how many entries left the set."""
-        if not self.filtering or iteration < self.warmup:
+        """Reject the novel entries of a batch (buffer indices) that fail the gate with threshold
+        ``tau`` (px; default ``tau_r``), whether it is open or not (:meth:`step` calls it once it
+        is); returns how many entries left the set."""
+        if not self.filtering:
             return 0
         tau = self.tau_r if tau is None else float(tau)
         fail = self.is_novel[batch] & self.active[batch] & ~(valid & (errors < tau))
@@ -103,12 +164,22 @@ class PoIFilter:
         return self.novel_kept / n if n else 0.0
 
     def state(self) -> dict:
-        return {"active": self.active.clone(), "rejected_at": self.rejected_at.clone(), "warmup": self.warmup}
+        return {"active": self.active.clone(), "rejected_at": self.rejected_at.clone(), "gate_at": self.gate_at,
+                "mapping_median": self.mapping_median, "mapping_quantile": self.mapping_quantile}
 
     def load_state(self, state: dict) -> None:
+        """Resume from :meth:`state`, or from an older checkpoint's: its ``warmup`` was the gate's
+        iteration once open, a number past ``latest`` while shut, and its running averages lay
+        beside the filter's state (the caller merges them in: scr/train.py)."""
         self.active = state["active"].clone()
         self.rejected_at = state["rejected_at"].clone()
-        self.warmup = int(state.get("warmup", self.warmup))
+        if "gate_at" in state:
+            self.gate_at = None if state["gate_at"] is None else int(state["gate_at"])
+        elif "warmup" in state:
+            w = int(state["warmup"])
+            self.gate_at = w if self.filtering and w <= self.latest else None
+        self.mapping_median = float(state.get("mapping_median", self.mapping_median))
+        self.mapping_quantile = float(state.get("mapping_quantile", self.mapping_quantile))
         self._indices = self._held = None
 
     def kept_pixels(self, buffer, only_kept: bool = True) -> dict:

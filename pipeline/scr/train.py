@@ -15,11 +15,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
 
-from ..core.atomic import torch_save_atomic, write_json_atomic
+from ..core.atomic import torch_save_atomic
 from ..core.capture import views_digest
 from ..core.config import check_value, schema_default
 from .encoder import cell_centres, encode, load_encoder, resize_for_encoder
@@ -146,49 +147,47 @@ def _config_key(cfg: SCRConfig, views_key: str) -> str:
     return hashlib.sha256(json.dumps([d, views_key], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-@dataclass(frozen=True)
-class BaseFork:
-    """Hand-over from a poi run to a base run of the same settings at the poi run's gate.
+@dataclass
+class TrainState:
+    """What :class:`TrainHook` methods see of a :func:`train_scr` run: its settings, buffer, filter,
+    head and optimiser state; ``iteration``: the iterations done (where a checkpoint of now would
+    resume); ``start``: where this process began (0, or the resumed checkpoint's iteration)."""
 
-    With ``hold_novel_until_gate`` a poi run trains exactly as base mode up to its gate: it draws
-    only mapping entries, which come first in its buffer as in base's (same images, same
-    augmentation generator), from the same batch generator, and the loss never sees a novel pixel.
-    So at the iteration its gate opens the poi run holds the state a base run would have there.
-    With a fork it writes that state as the base run's own checkpoint in ``workdir`` (the base
-    run's scr/ folder: base resumes from it, bit-identical to a base run from the first iteration,
-    tests/test_scr_train.py), then ``signal`` (JSON: ``forked_at``, the iteration base resumes
-    at, or null and a ``reason``), and trains on with ``threads_after`` torch threads so that the
-    base run can take the rest of the machine. The demo trains poi and base this way: their common
-    part once, with every core (runner/compare.py).
-
-    The poi run also hands base its feature buffer (the mapping part of its own), encoded with
-    ``threads_after`` threads: the encoder's float rounding depends on the thread count (the
-    head's training does not: measured bit-identical at 1 and 2 threads on the demo's buffer), so
-    that buffer is the one base would encode on its own share, and base skips encoding it."""
-
-    workdir: Path
-    signal: Path
-    threads_after: int | None = None
-
-    def paths(self, cfg: SCRConfig, mapping_key: str) -> tuple[Path, Path]:
-        """The checkpoint and feature buffer of base mode with ``cfg``'s settings on the mapping
-        views of content key ``mapping_key`` (its run key)."""
-        key = _config_key(dataclasses.replace(cfg, mode="base"), mapping_key)
-        return Path(self.workdir) / f"checkpoint-{key}.pt", Path(self.workdir) / f"buffer-{key}.pt"
-
-    def tell(self, forked_at: int | None, reason: str = "") -> None:
-        write_json_atomic(self.signal, {"forked_at": forked_at, "reason": reason})
+    cfg: SCRConfig
+    reporter: object
+    rank: int
+    mapping_key: str  # views_digest of the mapping views (the key of a base run on them)
+    mapping_views: int
+    buffer: FeatureBuffer
+    filt: PoIFilter
+    head: SCRHead
+    opt: object
+    sched: object
+    gen: torch.Generator
+    history: list
+    start: int
+    iteration: int
 
 
-def _fork_blocker(cfg: SCRConfig, buffer: FeatureBuffer, filt: PoIFilter, start: int) -> str:
-    """Why a poi run cannot hand base its state at the gate ("" when it can)."""
-    if cfg.mode != "poi" or not cfg.hold_novel_until_gate:
-        return "only a poi run that holds the novel pixels until its gate trains as base mode does"
-    if not buffer.mapping_first():
-        return "the buffer's mapping entries do not come first"
-    if start > 0 and filt.warmup < start:
-        return f"resumed at iteration {start}, after the gate (iteration {filt.warmup})"
-    return ""
+class TrainHook:
+    """Callbacks of :func:`train_scr` outside its loop's work (these do nothing; the base fork,
+    :class:`pipeline.scr.base_fork.BaseFork`, is one). ``before_encoding``: the feature buffer is
+    about to be encoded (the loop sets ``scr.threads`` again after); ``on_start``: before the first
+    iteration; ``on_gate_open``: at the end of the iteration at which the PoI gate opened (its
+    report in ``history``, before any checkpoint); ``on_end``: the loop has ended, ``status``
+    "finished" or "cancelled"."""
+
+    def before_encoding(self, cfg: SCRConfig) -> None:
+        pass
+
+    def on_start(self, state: TrainState) -> None:
+        pass
+
+    def on_gate_open(self, state: TrainState) -> None:
+        pass
+
+    def on_end(self, state: TrainState, status: str) -> None:
+        pass
 
 
 def _load_resume_file(path: Path, reporter, use=lambda state: state):
@@ -230,30 +229,14 @@ def _save_resume_file(state, path: Path) -> None:
                                "run again to resume") from None
 
 
-def _take_share(fork: BaseFork | None) -> None:
-    """Train on with the fork's share of torch threads (``BaseFork.threads_after``), if it names one."""
-    if fork is not None and fork.threads_after:
-        torch.set_num_threads(max(1, int(fork.threads_after)))
-
-
-def _write_fork(fork: BaseFork, path: Path, iteration: int, head, opt, sched, gen, history, mapping_median,
-                base_filter: PoIFilter, reporter) -> bool:
-    """The base run's checkpoint at ``iteration`` (unless that run is there already); True when written."""
-    if path.is_file():
-        try:
-            done = int(torch.load(path, weights_only=True)["iteration"])
-        except Exception:  # noqa: BLE001 -- a cut file is replaced
-            done = -1
-        if done >= iteration:
-            fork.tell(None, f"the base run is at iteration {done} already")
-            return False
-    torch_save_atomic({"iteration": iteration, "head": head.state_dict(), "optimizer": opt.state_dict(),
-                       "scheduler": sched.state_dict(), "generator": gen.get_state(), "filter": base_filter.state(),
-                       "history": [dict(h, poi_fraction=base_filter.poi_fraction) for h in history],
-                       "mapping_median": mapping_median}, path)
-    fork.tell(iteration)
-    reporter.log(f"base mode forked at iteration {iteration} ({path})")
-    return True
+def gate_filter(cfg: SCRConfig, is_novel: torch.Tensor) -> PoIFilter:
+    """The run's PoI filter: its gate opens from ``warmup_fraction`` of the run on, once the mapping
+    pixels' median error is under the threshold, at ``gate_latest_fraction`` at the latest."""
+    earliest = int(cfg.warmup_fraction * cfg.iterations)
+    return PoIFilter(is_novel, cfg.mode, cfg.tau_r, earliest, cfg.por_count, cfg.seed,
+                     hold_until_gate=cfg.hold_novel_until_gate,
+                     latest=max(earliest, int(cfg.gate_latest_fraction * cfg.iterations)),
+                     tau_quantile=cfg.tau_r_quantile)
 
 
 def decay_start(cfg: SCRConfig, filt: PoIFilter, iteration: int) -> int:
@@ -262,7 +245,7 @@ def decay_start(cfg: SCRConfig, filt: PoIFilter, iteration: int) -> int:
     so the weight stays ``w_max``)."""
     if cfg.w_decay_from != "gate" or not filt.filtering:
         return 0
-    return min(filt.warmup, iteration)
+    return iteration if filt.gate_at is None else min(filt.gate_at, iteration)
 
 
 def _dist():
@@ -277,14 +260,15 @@ def _dist():
 
 def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None, image_root=None,
               encoder=None, buffer: FeatureBuffer | None = None, observer=None, depths: dict | None = None,
-              fork: BaseFork | None = None, prune: bool = False) -> SCRResult:
+              hooks: Sequence[TrainHook] = (), prune: bool = False) -> SCRResult:
     """Train a head; mapping views are Views with image files (under ``image_root``) or ViewImages;
     novel views are ViewImages (kind "novel"). With ``workdir`` the buffer and checkpoints are
     kept there and a killed run resumes where it stopped. ``observer(iteration, errors, valid,
     is_novel)``, when given, sees every batch's reprojection errors (px, CPU tensors), e.g. to
     measure how novel pixels' errors compare with mapping pixels' (benchmarks/bench_poi_errors.py).
     ``depths``: registered depth maps of mapping views by name, read when ``depth_weight > 0``.
-    ``fork``: hand a base run of the same settings this run's state at the gate (:class:`BaseFork`).
+    ``hooks``: :class:`TrainHook` callbacks, e.g. :class:`pipeline.scr.base_fork.BaseFork` (hand a
+    base run of the same settings this run's state at the gate).
     Checkpoints and buffers are keyed by the settings and the views' content (names, poses,
     pixels: :func:`pipeline.core.capture.views_digest`); ``prune`` deletes the other keys' files in
     ``workdir`` (a stage's own folder, where they are stale)."""
@@ -320,7 +304,8 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     if buffer is None:
         from tqdm import tqdm
 
-        _take_share(fork)  # base's own buffer (BaseFork)
+        for h in hooks:
+            h.before_encoding(cfg)
 
         bar = tqdm(total=len(mapping_views) * resolved_passes(cfg.buffer, len(mapping_views)) + len(novel_views), desc="encoding",
                    disable=rank != 0, leave=False)
@@ -337,13 +322,7 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     if cfg.depth_weight > 0 and buffer.target is None:
         reporter.log("scr.depth_weight is set but no mapping view has a registered depth map: RGB only")
 
-    earliest = int(cfg.warmup_fraction * cfg.iterations)
-    latest = max(earliest, int(cfg.gate_latest_fraction * cfg.iterations))
-    # the gate's opening iteration is decided during training (filt.warmup = "not yet" until then)
-    filt = PoIFilter(buffer.is_novel, cfg.mode, cfg.tau_r, cfg.iterations + 1, cfg.por_count, cfg.seed,
-                     hold_until_gate=cfg.hold_novel_until_gate)
-    mapping_median = float("inf")  # running average of the batches' median mapping error (px)
-    mapping_quantile = float("inf")  # ... and of their tau_r_quantile quantile (scr.tau_r_quantile)
+    filt = gate_filter(cfg, buffer.is_novel)
     head = SCRHead(buffer.features.shape[1], cfg.head_width, cfg.head_blocks, buffer.mean).to(device)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_max / 25, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr_max, total_steps=cfg.iterations + 1,
@@ -354,40 +333,29 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     if ckpt_path is not None and ckpt_path.is_file():
         def resume(ck):
             head.load_state_dict(ck["head"]), opt.load_state_dict(ck["optimizer"]), sched.load_state_dict(ck["scheduler"])
-            gen.set_state(ck["generator"]), filt.load_state(ck["filter"])
+            gen.set_state(ck["generator"])
+            # older checkpoints keep the filter's running averages beside its state
+            beside = {k: ck[k] for k in ("mapping_median", "mapping_quantile") if k in ck}
+            filt.load_state({**beside, **ck["filter"]})
             return ck
 
         ck = _load_resume_file(ckpt_path, reporter, resume)
         if ck is not None:
             history, start = ck["history"], ck["iteration"]
-            mapping_median = ck.get("mapping_median", mapping_median)
-            mapping_quantile = ck.get("mapping_quantile", mapping_quantile)
             reporter.log(f"resumed from iteration {start}")
     model = head
     if dist is not None:
         model = torch.nn.parallel.DistributedDataParallel(head)
-    fork_path = base_filter = None
-    if fork is not None and rank == 0:
-        blocker = _fork_blocker(cfg, buffer, filt, start)
-        if blocker:  # base starts now, from its first iteration: this run takes its share from here
-            fork.tell(None, blocker)
-            reporter.log(f"no base fork: {blocker}")
-            _take_share(fork)
-        else:
-            n_map = int((~buffer.is_novel).sum())
-            fork_path, base_buffer = fork.paths(cfg, mapping_key)
-            base_filter = PoIFilter(torch.zeros(n_map, dtype=torch.bool), "base", cfg.tau_r, cfg.iterations + 1,
-                                    cfg.por_count, cfg.seed)
-            if not base_buffer.is_file():
-                torch_save_atomic(buffer.mapping_part(len(mapping_views)).state(), base_buffer)
+    state = TrainState(cfg, reporter, rank, mapping_key, len(mapping_views), buffer, filt, head, opt, sched, gen,
+                       history, start, start)
+    for h in hooks:
+        h.on_start(state)
 
     def save_checkpoint(it):
         if ckpt_path is not None and rank == 0:
             _save_resume_file({"iteration": it, "head": head.state_dict(), "optimizer": opt.state_dict(),
                                 "scheduler": sched.state_dict(), "generator": gen.get_state(),
-                                "filter": filt.state(), "history": history, "mapping_median": mapping_median,
-                                "mapping_quantile": mapping_quantile},
-                               ckpt_path)
+                                "filter": filt.state(), "history": history}, ckpt_path)
 
     feats, pixels, frames = buffer.features, buffer.pixels, buffer.frame
     targets = buffer.target if cfg.depth_weight > 0 else None
@@ -397,13 +365,22 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
     amp = amp_dtype(device, cfg.autocast)  # None: float32 (a CPU without native bfloat16, or autocast off)
     scaler = torch.amp.GradScaler("cuda") if (dev_type == "cuda" and amp is not None) else None
     N = cfg.iterations
+    # distributed: the ranks agree on the gate and on the filter's set (the minimum over the ranks),
+    # reduced on the training device (NCCL takes no CPU tensors) and handed back on the CPU
+    def agree(a):
+        on_device = a.to(device)
+        dist.all_reduce(on_device, op=dist.ReduceOp.MIN)
+        return on_device.cpu()
+
+    agree = None if dist is None else agree
     head.train()
     for it in range(start, N):
         if reporter.should_stop():
             save_checkpoint(it)
             reporter.log(f"cancelled at iteration {it}; checkpoint saved")
-            if fork_path is not None:
-                fork.tell(None, f"cancelled at iteration {it}, before the gate")
+            state.iteration = it
+            for h in hooks:
+                h.on_end(state, "cancelled")
             return SCRResult("cancelled", head, it, history, filt.novel_total, filt.novel_kept,
                              buffer_size=len(buffer), seconds=time.time() - t0)
         active = filt.active_indices(it)
@@ -430,50 +407,31 @@ def train_scr(config, mapping_views, novel_views=(), workdir=None, reporter=None
             loss.backward()
             opt.step()
         sched.step()
-        with torch.no_grad():
-            m_err = err[~novel]
-            if len(m_err):
-                med = float(m_err.median())
-                mapping_median = med if not np.isfinite(mapping_median) else 0.9 * mapping_median + 0.1 * med
-                if cfg.tau_r_quantile is not None:
-                    q = float(torch.quantile(m_err.float(), cfg.tau_r_quantile))
-                    mapping_quantile = q if not np.isfinite(mapping_quantile) else 0.9 * mapping_quantile + 0.1 * q
-        tau_gate = cfg.tau_r if cfg.tau_r_quantile is None else max(cfg.tau_r, mapping_quantile)
-        if filt.filtering and filt.warmup > it and it >= earliest and (mapping_median < tau_gate or it >= latest):
-            filt.warmup = it
-            reporter.log(f"PoI gate opens at iteration {it}: mapping median error {mapping_median:.1f} px"
-                         + ("" if mapping_median < cfg.tau_r else
-                            f", still above tau_r = {cfg.tau_r:g} px (the head is undertrained: "
-                            "consider more iterations or a larger tau_r)"))
-        if filt.filtering and it >= filt.warmup:
-            filt.update(mine, err.cpu(), valid.cpu(), it, tau_gate)
-            if dist is not None:
-                a = filt.active.to(torch.int32)
-                dist.all_reduce(a, op=dist.ReduceOp.MIN)
-                filt.merge(a.bool(), it)
+        tau_gate = filt.step(it, mine, err, valid, log=reporter.log, agree=agree)
         if (it + 1) % cfg.report_every == 0 or it + 1 == N:
             with torch.no_grad():
+                m_err = err[~novel]
                 stats = dict(loss=float(loss), poi_fraction=filt.poi_fraction, gate_tau_px=tau_gate,
                              median_error_px=float(m_err.median()) if len(m_err) else float("nan"),
                              inlier_fraction=float((m_err < 10).float().mean()) if len(m_err) else float("nan"))
             history.append({"iteration": it + 1, **stats})
             reporter.progress(it + 1, N, **stats)
-        if fork_path is not None and filt.warmup == it:  # the gate opened at this iteration
-            if _write_fork(fork, fork_path, it + 1, head, opt, sched, gen, history, mapping_median, base_filter,
-                           reporter):
-                _take_share(fork)
-            fork_path = None
+        if filt.gate_at == it:  # the gate opened at this iteration
+            state.iteration = it + 1
+            for h in hooks:
+                h.on_gate_open(state)
         if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0 and it + 1 < N:
             save_checkpoint(it + 1)
-    if fork_path is not None:
-        fork.tell(None, "the gate did not open")
+    state.iteration = N
+    for h in hooks:
+        h.on_end(state, "finished")
     head.eval()
     exports = export_novel_views(head, encoder, buffer, filt, novel_views, cfg) if novel_views else []
     if workdir is not None and rank == 0:
         torch_save_atomic({**head_state(head), "scr_config": cfg.to_dict()}, workdir / "head.pt")
         save_checkpoint(N)
     return SCRResult("finished", head, N, history, filt.novel_total, filt.novel_kept, exports,
-                     len(buffer), time.time() - t0, filt.warmup if filt.filtering and filt.warmup <= N else None)
+                     len(buffer), time.time() - t0, filt.gate_at)
 
 
 @torch.no_grad()

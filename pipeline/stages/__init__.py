@@ -9,7 +9,7 @@ evaluate  -> eval/poses.csv, summary.json, errors.png             background job
 report    -> report/report.md, scene.blend                        background job + in process (bpy: .blend)
 
 When a stage is current, and what a stage gets (:class:`StageContext`): :mod:`pipeline.stages.base`.
-Torch work runs in a separate process through :mod:`pipeline.runner.job` (job kind ``stage``),
+Torch work runs in a separate process through :mod:`pipeline.workspace.job` (job kind ``stage``),
 never in Blender's process; headless callers block on it and print its progress.
 """
 from __future__ import annotations
@@ -18,9 +18,10 @@ import sys
 import time
 from pathlib import Path
 
+from ..core.atomic import write_json_atomic
 from ..core.config import validate_config
 from ..core.errors import StageError
-from ..runner.workspace import Workspace, fingerprint, own_peak_rss_mb, peak_rss_mb, write_json_atomic
+from ..workspace.workspace import Workspace, fingerprint, own_peak_rss_mb, peak_rss_mb
 from . import capture, evaluate, gaussians, render, report, sample, train
 from .base import run_request as base_run_request
 from .base import (Stage, StageContext, StageOutcome, output_key, output_signatures, stage_fingerprint, stage_inputs,
@@ -134,7 +135,7 @@ def run_pipeline(workspace, cfg: dict, stages=None, *, force: bool = False, log=
     The config is validated before anything is written: the workspace keeps only valid configs.
     ``job_threads``: torch threads of the stage jobs instead of ``scr.threads`` (a share of the
     machine; in no key, see :class:`StageContext`). ``scr_fork``: the train stage's hand-over to a
-    base run (:class:`pipeline.scr.train.BaseFork` as a dict; in no key)."""
+    base run (:class:`pipeline.scr.base_fork.BaseFork` as a dict; in no key)."""
     cfg = validate_config(cfg)
     names = list(stages) if stages else STAGE_NAMES
     for n in names:
@@ -168,7 +169,7 @@ def _lock_label(names) -> str:
 
 def _attach_follower():
     """While attached to another run of the workspace: print its running job's progress."""
-    from ..runner.job import ProgressPrinter, read_progress
+    from ..workspace.job import ProgressPrinter, read_progress
 
     state = {"job": None, "offset": 0, "printer": None}
 

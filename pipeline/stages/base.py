@@ -31,7 +31,7 @@ from typing import Callable
 from ..core.capture import Capture, View, read_capture_json
 from ..core.config import validate_config, with_threads
 from ..core.errors import StageError
-from ..runner.workspace import Workspace, fingerprint, note_lock_job
+from ..workspace.workspace import Workspace, fingerprint, note_lock_job
 
 # Files up to this size are keyed by their content (sha256), larger ones by size and mtime.
 HASH_LIMIT_BYTES = 4 << 20
@@ -60,8 +60,8 @@ class StageContext:
     # not in config.json. The demo sets it when it trains two modes side by side.
     job_threads: int | None = None
     # The train stage of a poi run with the hold: hand a base run of the same settings its state at
-    # the gate (scr.train.BaseFork as a dict: workdir, signal, threads_after). Like job_threads it
-    # changes how the machine is shared, not what the run computes: in no key.
+    # the gate (scr.base_fork.BaseFork.spec(), JSON for the job: the train job adds it to its
+    # hooks). Like job_threads it changes how the machine is shared, not what the run computes: in no key.
     scr_fork: dict | None = None
 
     def section(self, name: str) -> dict:
@@ -262,7 +262,7 @@ def run_request(stages, cfg: dict, force: bool = False) -> str:
 
 
 def _job_python(cfg: dict) -> str | None:
-    from ..runner.job import find_job_python
+    from ..workspace.job import find_job_python
 
     return find_job_python(cfg.get("job", {}).get("python", "") or "", preferred_source="setting job.python")
 
@@ -273,7 +273,7 @@ def run_in_job(ctx: StageContext, name: str) -> dict:
     The job folder is ``jobs/<name>``. A job of the same settings that was cancelled or failed is
     resumed (it continues from its checkpoints); one with other settings is replaced.
     """
-    from ..runner.job import JOB_FILE, follow_job, read_json, read_status, resume_job, start_job
+    from ..workspace.job import JOB_FILE, follow_job, read_json, read_status, resume_job, start_job
 
     ws, cfg = ctx.ws, ctx.config
     workdir = ws.root / "jobs" / name
@@ -312,7 +312,7 @@ def run_in_job(ctx: StageContext, name: str) -> dict:
 
 def _follow_nested(ctx: StageContext, workdir: Path, name: str):
     """Inside a 'pipeline' job: forward the stage job's progress and the outer cancel request."""
-    from ..runner.job import request_cancel, wait_job
+    from ..workspace.job import request_cancel, wait_job
 
     parent = ctx.parent
     state = {"cancelled": False}

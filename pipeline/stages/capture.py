@@ -2,7 +2,8 @@
 
 Writes ``capture/capture.json`` (cameras, poses, kinds, image paths, sparse points) and a COLMAP
 model of it in ``capture/colmap/``. Sources (``scene.source``): ``demo`` renders the embedded demo
-room with Blender (in this process: it needs bpy), ``colmap`` reads a COLMAP model folder (and its
+room with Blender (in this process: it needs bpy; the renderer is the Blender adapter the entry
+points install, :mod:`pipeline.stages.adapters`), ``colmap`` reads a COLMAP model folder (and its
 photos), ``7scenes`` a 7-Scenes style folder. Runs in process.
 """
 from __future__ import annotations
@@ -13,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.atomic import write_json_atomic
 from ..core.capture import Capture, write_capture_json
-from ..core.errors import InputError
-from ..runner.workspace import write_json_atomic
+from ..core.demo_capture import DEMO_ROOM_BLEND, SyntheticCaptureConfig
+from ..core.errors import InputError, StageError
+from .adapters import ADAPTERS
 from .base import Stage, StageContext
 
 
@@ -62,15 +65,15 @@ def write_colmap(views, points, colors, out_dir: Path, capture: Capture | None =
 def demo_capture_config(d: dict):
     """The demo room's ``SyntheticCaptureConfig`` from the config's ``[demo]`` section (the schema's
     keys and defaults)."""
-    from ..blender.demo_room import SyntheticCaptureConfig
-
     return SyntheticCaptureConfig.from_config(d)
 
 
 def _from_demo(ctx: StageContext) -> Capture:
-    from ..blender.demo_room import render_synthetic_capture
-
-    return render_synthetic_capture(ctx.ws.capture_dir, demo_capture_config(ctx.section("demo")))
+    if ADAPTERS.demo_render is None:
+        raise StageError("[capture] scene.source 'demo' renders the demo room with Blender, and this process "
+                         "has no Blender adapters installed (pipeline.blender.adapters.install(); the command "
+                         "line, the job process and the Ray task install them)")
+    return ADAPTERS.demo_render(ctx.ws.capture_dir, demo_capture_config(ctx.section("demo")))
 
 
 def _from_colmap(ctx: StageContext) -> Capture:
@@ -139,13 +142,10 @@ def inputs(ctx: StageContext) -> list[Path]:
     source = scene.get("source")
     files: list[Path] = []
     if source == "demo":
-        from ..blender.demo_room import DEMO_ROOM_BLEND
-
         files.append(DEMO_ROOM_BLEND)
         try:  # the photographs of its walls: the HDRIs of the Blender that renders it
-            from ..blender.photo_textures import PhotoSource
-
-            files += PhotoSource().files()
+            if ADAPTERS.demo_files is not None:
+                files += ADAPTERS.demo_files()
         except ImportError:  # no bpy here: the capture stage cannot run anyway
             pass
     elif source in ("colmap", "7scenes") and scene.get("path"):

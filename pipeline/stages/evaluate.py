@@ -28,11 +28,11 @@ def pose_refiner(ws, cfg: dict, capture, sc=None):
     from types import SimpleNamespace
 
     from ..gaussians.model import read_ply
-    from ..gaussians.train import load_image
+    from ..io.images import load_image
     from ..scr.pose_refine import GaussianReference, RefineSettings, XFeatMatcher, refine_pose
     from ..views.refiner_base import ReferenceView
     from ..views.warp import select_references
-    from .render import ReferenceDepths
+    from ..views.reference import ReferenceDepths
 
     settings = RefineSettings.from_config(cfg["evaluate"])
     if not ws.gaussians_ply.is_file():

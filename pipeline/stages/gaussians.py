@@ -9,13 +9,15 @@ from pathlib import Path
 
 from ..core.capture import views_digest
 from ..core.depth import registered_depths
-from ..runner.workspace import fingerprint
+from ..workspace.workspace import fingerprint
 from .base import Stage, StageContext, load_capture, run_in_job
 
 
 def job(ctx: StageContext) -> dict:
     from ..gaussians.model import read_ply, write_ply
-    from ..gaussians.train import TrainConfig, evaluate_views, load_image, train_gaussians
+    from ..gaussians.config import TrainConfig
+    from ..gaussians.train import evaluate_views, train_gaussians
+    from ..io.images import load_image
 
     ws, reporter = ctx.ws, ctx.reporter
     g = ctx.section("gaussians")
@@ -26,7 +28,7 @@ def job(ctx: StageContext) -> dict:
         return {"imported": str(g["ply"]), "gaussians": int(model.num_gaussians)}
     capture = load_capture(ws)
     it = int(g["iterations"])
-    # the [gaussians] keys, the schedule scaled to the run (gaussians.train.schedule), checkpoints
+    # the [gaussians] keys, the schedule scaled to the run (gaussians.config.schedule), checkpoints
     # every tenth of the run
     tc = TrainConfig.from_config(g, num_threads=2, checkpoint_every=max(100, it // 10))
     # The checkpoint is keyed by the settings and the training views (names, poses, image files:

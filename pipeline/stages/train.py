@@ -7,18 +7,17 @@ scene coordinates) into each EXR, a mask picture per view in ``novel/masks/`` an
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from ..core.atomic import write_json_atomic
 from ..core.camera import resize_nearest
 from ..core.capture import Capture
 from ..core.color import linear_to_srgb
 from ..core.config import DEFAULTS
 from ..core.depth import registered_depths
 from ..core.errors import InputError, StageError
-from ..runner.workspace import Workspace, write_json_atomic
 from ..scr.precision import precision_name
+from ..workspace.workspace import Workspace
 from .base import Stage, StageContext, load_capture, load_novel_views, remove_orphans, run_in_job
 
 # scr-section keys the stage reads itself: export_layers (write the PoI layers into the EXRs),
@@ -71,7 +70,7 @@ def novel_view_images(ws: Workspace, use_refined: bool = True, warped_only: bool
 def _export_layers(ws: Workspace, result, work_height: int, use_refined: bool = True) -> None:
     """The PoI layers of every novel view into its EXR, a mask picture each, and the kept fractions."""
     from ..io.exr import CELL_SIZE, add_layers, image_size, read_header, read_view_exr
-    from ..runner.report import write_mask_picture
+    from .report_writer import write_mask_picture
 
     fractions = {}
     for e in result.novel_exports:
@@ -98,7 +97,8 @@ def _export_layers(ws: Workspace, result, work_height: int, use_refined: bool = 
 def job(ctx: StageContext) -> dict:
     from ..core.atomic import torch_save_atomic
     from ..scr.head import head_state
-    from ..scr.train import BaseFork, train_scr
+    from ..scr.base_fork import BaseFork
+    from ..scr.train import train_scr
 
     ws, cfg = ctx.ws, ctx.config
     capture = load_capture(ws)
@@ -110,12 +110,9 @@ def job(ctx: StageContext) -> dict:
     warped_only = bool(cfg["scr"].get("warped_only", False))
     novel = novel_view_images(ws, use_refined, warped_only) if sc.get("mode", "poi") != "base" else []
     depths = registered_depths(capture, mapping) if float(sc.get("depth_weight") or 0) > 0 else None
-    fork = None
-    if ctx.scr_fork:
-        f = ctx.scr_fork
-        fork = BaseFork(Path(f["workdir"]), Path(f["signal"]), f.get("threads_after"))
+    hooks = [BaseFork.from_spec(ctx.scr_fork)] if ctx.scr_fork else []  # hand base this run's state at the gate
     result = train_scr(sc, mapping, novel, workdir=ws.scr_dir, reporter=ctx.reporter, image_root=capture.image_dir,
-                       depths=depths, fork=fork, prune=True)
+                       depths=depths, hooks=hooks, prune=True)
     if result.status == "cancelled":
         return {"status": "cancelled"}
     torch_save_atomic(head_state(result.head), ws.scr_dir / "head.pt")

@@ -240,7 +240,7 @@ def check_refiner_in_job_python(name: str, model: str | None = None, allow_downl
     import json
     import subprocess
 
-    from ..runner.job import find_job_python
+    from ..workspace.job import find_job_python
 
     refiner_backend(name)
     python = find_job_python(python_preference, module="numpy")

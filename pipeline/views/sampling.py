@@ -484,15 +484,15 @@ def write_fisher_job_input(path, capture, settings, keep=()) -> None:
     """The input file of a ``run_job`` call: mapping views, sparse points, kept views, settings."""
     import dataclasses
 
-    from ..runner.job import write_json_atomic
+    from ..workspace.job import write_job_json
 
-    write_json_atomic(path, {"source": capture.source, "views": views_to_json(capture.views_of_kind("mapping")),
-                             "points": np.asarray(capture.points, float).reshape(-1, 3).tolist(),
-                             "keep": views_to_json(list(keep)), "settings": dataclasses.asdict(settings)})
+    write_job_json(path, {"source": capture.source, "views": views_to_json(capture.views_of_kind("mapping")),
+                          "points": np.asarray(capture.points, float).reshape(-1, 3).tolist(),
+                          "keep": views_to_json(list(keep)), "settings": dataclasses.asdict(settings)})
 
 
 def run_fisher_job(params: dict, reporter) -> dict:
-    """Job kind for :mod:`pipeline.runner.job`: Fisher sampling in a background process.
+    """Job kind for :mod:`pipeline.workspace.job`: Fisher sampling in a background process.
 
     ``params``: ``input`` (from :func:`write_fisher_job_input`), ``model`` (Gaussian .ply) and
     ``output`` (JSON list of the picked novel views, written atomically).
@@ -505,7 +505,7 @@ def run_fisher_job(params: dict, reporter) -> dict:
     from ..core.capture import Capture
     from ..core.errors import InputError
     from ..gaussians.model import read_ply
-    from ..runner.job import write_json_atomic
+    from ..workspace.job import write_job_json
 
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
     data = json.loads(Path(params["input"]).read_text())
@@ -518,5 +518,5 @@ def run_fisher_job(params: dict, reporter) -> dict:
     reporter.log(f"Fisher sampling: {settings.count} views from {settings.candidates} candidates")
     views = sample_novel_views(capture, settings, keep=views_from_json(data["keep"]), model=read_ply(model_path),
                                progress=lambda step, total: reporter.progress(step, total))
-    write_json_atomic(params["output"], views_to_json(views))
+    write_job_json(params["output"], views_to_json(views))
     return {"status": "finished", "output": str(params["output"]), "count": len(views)}

@@ -1,8 +1,8 @@
 """Background jobs: a file protocol in a work folder, a detached launcher and a monitor (bpy-free).
 
-A job is one child process (``pipeline/runner/job_worker.py WORKDIR``) that runs one registered job kind
-(``JOB_KINDS``) with JSON parameters. Everything about it lives in its work folder, so any reader
-(the add-on, a re-opened .blend, ``blender -b``, a terminal) can attach at any time:
+A job is one child process (``pipeline/runner/job_worker.py WORKDIR``, the job process's entry) that
+runs one registered job kind (``JOB_KINDS``) with JSON parameters. Everything about it lives in its
+work folder, so any reader (the add-on, a re-opened .blend, ``blender -b``, a terminal) can attach at any time:
 
 ``job.json``        what to run: kind, params, python, run count (written by the launcher)
 ``launch.json``     pid, process identity and host of the latest run (written by the launcher)
@@ -25,7 +25,6 @@ A job that sees ``should_stop()`` saves a checkpoint in its workdir and returns
 from __future__ import annotations
 
 import datetime
-import importlib
 import json
 import os
 import signal
@@ -38,15 +37,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from ..core.atomic import write_json_atomic as _write_json_atomic
+from ..core.atomic import write_json_atomic
 from ..core.errors import InputError, StageError
 
-# Job kind -> "module:function". A module named "pipeline.x" is resolved inside this package,
-# so the registry also works inside the installed extension (bl_ext.<repo>.poi_filter.pipeline).
+# Job kind -> "module:function", imported by the job process's entry (pipeline/runner/job_worker.py,
+# which ranks above every module named here; tests/test_layout.py holds that). A module named
+# "pipeline.x" is resolved inside this package, so the registry also works inside the installed
+# extension (bl_ext.<repo>.poi_filter.pipeline).
 JOB_KINDS = {
     "scr_train": "pipeline.scr.train:run_job",
     "gaussian_train": "pipeline.gaussians.train:run_job",
-    "count_test": "pipeline.runner.job:_count_test_job",
+    "count_test": "pipeline.workspace.job:_count_test_job",
     "stage": "pipeline.stages:run_stage_job",  # the torch part of a pipeline stage (pipeline/stages/)
     "fisher_views": "pipeline.views.sampling:run_fisher_job",
     "pipeline": "pipeline.stages:run_pipeline_job",  # several stages for the add-on (pipeline/blender/pipeline_job.py)
@@ -62,7 +63,8 @@ PROGRESS_FILE = "progress.jsonl"
 LOG_FILE = "log.txt"
 CANCEL_FILE = "cancel.json"
 
-WORKER_SCRIPT = Path(__file__).with_name("job_worker.py")
+# The job process runs the entry point beside the command line (a path to launch, not an import).
+WORKER_SCRIPT = Path(__file__).parent.parent / "runner" / "job_worker.py"
 ADDON_DIR = Path(__file__).resolve().parents[2]
 
 # Cancel escalation: cancel request, then SIGTERM after CANCEL_GRACE_S, then SIGKILL after
@@ -76,14 +78,13 @@ _LAUNCHED: dict[int, subprocess.Popen] = {}
 
 # ---------------------------------------------------------------- small file helpers
 
-def write_json_atomic(path, obj, durable: bool = True) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (temp file in the same folder + os.replace).
+def write_job_json(path, obj, durable: bool = True) -> None:
+    """Write ``obj`` to ``path`` in the job files' format (indent 1, keys in order, numpy values as
+    lists) through :func:`pipeline.core.atomic.write_json_atomic`.
 
     ``durable`` also flushes the data to disk first (checkpoints); status updates skip that.
-    The job files' format (indent 1, keys in order, numpy values as lists) over
-    :func:`pipeline.core.atomic.write_json_atomic`.
     """
-    _write_json_atomic(path, obj, indent=1, sort_keys=False, default=_json_default, durable=durable)
+    write_json_atomic(path, obj, indent=1, sort_keys=False, default=_json_default, durable=durable)
 
 
 def read_json(path) -> dict | None:
@@ -127,23 +128,6 @@ def format_duration(seconds) -> str:
     return f"{h}:{m:02d}:{s:02d}"
 
 
-# ---------------------------------------------------------------- job kinds
-
-def resolve_job_kind(kind: str) -> Callable:
-    """The ``run_job`` function registered for ``kind`` (imports its module)."""
-    target = JOB_KINDS.get(kind)
-    if target is None:
-        raise StageError(f"unknown job kind {kind!r}; known kinds: {', '.join(sorted(JOB_KINDS))}")
-    module_name, _, func_name = target.partition(":")
-    if module_name == "pipeline" or module_name.startswith("pipeline."):
-        module_name = __package__.rpartition(".")[0] + module_name[len("pipeline"):]
-    module = importlib.import_module(module_name)
-    try:
-        return getattr(module, func_name)
-    except AttributeError:
-        raise StageError(f"job kind {kind!r}: {module_name} has no function {func_name}") from None
-
-
 # ---------------------------------------------------------------- processes
 
 def process_identity(pid: int) -> str | None:
@@ -158,7 +142,7 @@ def process_identity(pid: int) -> str | None:
 
 
 # Who hands a launched job file descriptors to keep (``provider(workdir) -> fds``): the workspace
-# lock registers itself (pipeline/runner/workspace.py), so that this module needs nothing of it.
+# lock registers itself (pipeline/workspace/workspace.py), so that this module needs nothing of it.
 _INHERITED_FDS: list = []
 
 
@@ -517,7 +501,7 @@ class JobReporter:
         self._dirty = False
         running = self._status["state"] == "running"
         try:
-            write_json_atomic(self.workdir / STATUS_FILE, self._status, durable=not running)
+            write_job_json(self.workdir / STATUS_FILE, self._status, durable=not running)
         except OSError:
             if not running:
                 raise
@@ -560,7 +544,7 @@ def start_job(kind: str, params: dict, workdir, python: str | None = None) -> Jo
         raise InputError(workdir / JOB_FILE, f"job parameters are not JSON ({exc})") from None
     workdir.mkdir(parents=True, exist_ok=True)
     python = python or find_job_python()
-    write_json_atomic(workdir / JOB_FILE, {"kind": kind, "params": params, "python": python,
+    write_job_json(workdir / JOB_FILE, {"kind": kind, "params": params, "python": python,
                                            "created_at": _now_iso(), "runs": 0})
     return _launch(workdir, python)
 
@@ -583,12 +567,12 @@ def _launch(workdir: Path, python: str) -> Job:
     job = read_json(workdir / JOB_FILE)
     run = int(job.get("runs", 0)) + 1
     job.update(runs=run, python=python)
-    write_json_atomic(workdir / JOB_FILE, job)
+    write_job_json(workdir / JOB_FILE, job)
     try:
         os.unlink(workdir / CANCEL_FILE)
     except FileNotFoundError:
         pass
-    write_json_atomic(workdir / STATUS_FILE, {"state": "starting", "kind": job["kind"], "run": run,
+    write_job_json(workdir / STATUS_FILE, {"state": "starting", "kind": job["kind"], "run": run,
                                               "updated_at": _now_iso()})
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     kwargs: dict = {}
@@ -596,7 +580,7 @@ def _launch(workdir: Path, python: str) -> Job:
         kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP | subprocess.DETACHED_PROCESS
     else:
         kwargs["start_new_session"] = True
-        # The workspace lock held here: the job holds it too while it runs (pipeline/runner/workspace.py).
+        # The workspace lock held here: the job holds it too while it runs (pipeline/workspace/workspace.py).
         kwargs["pass_fds"] = tuple(fd for provider in _INHERITED_FDS for fd in provider(workdir))
     with open(workdir / LOG_FILE, "ab") as log:
         log.write(f"--- run {run} of {job['kind']} at {_now_iso()} with {python}\n".encode())
@@ -606,11 +590,11 @@ def _launch(workdir: Path, python: str) -> Job:
                                     stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     close_fds=True, **kwargs)
         except OSError as exc:
-            write_json_atomic(workdir / STATUS_FILE, {"state": "failed", "kind": job["kind"], "run": run,
+            write_job_json(workdir / STATUS_FILE, {"state": "failed", "kind": job["kind"], "run": run,
                                                       "error": f"cannot start {python}: {exc}"})
             raise StageError(f"cannot start the background job with {python}: {exc}") from None
     _LAUNCHED[proc.pid] = proc
-    write_json_atomic(workdir / LAUNCH_FILE, {"pid": proc.pid, "identity": process_identity(proc.pid),
+    write_job_json(workdir / LAUNCH_FILE, {"pid": proc.pid, "identity": process_identity(proc.pid),
                                               "host": socket.gethostname(), "run": run, "python": python,
                                               "launched_at": _now_iso()})
     return Job(workdir, proc.pid)
@@ -622,7 +606,7 @@ def request_cancel(workdir) -> None:
     """Ask the job to save a checkpoint and stop (it polls ``reporter.should_stop()``)."""
     workdir = Path(workdir)
     if read_json(workdir / CANCEL_FILE) is None:
-        write_json_atomic(workdir / CANCEL_FILE, {"requested_at": time.time()})
+        write_job_json(workdir / CANCEL_FILE, {"requested_at": time.time()})
 
 
 def escalate_cancel(workdir, grace_s: float = CANCEL_GRACE_S, terminate_s: float = CANCEL_TERMINATE_S) -> str:
@@ -640,7 +624,7 @@ def escalate_cancel(workdir, grace_s: float = CANCEL_GRACE_S, terminate_s: float
         return "waiting"
     if "terminated_at" not in cancel:
         cancel["terminated_at"] = time.time()
-        write_json_atomic(workdir / CANCEL_FILE, cancel)
+        write_job_json(workdir / CANCEL_FILE, cancel)
         _signal_process(status.pid, signal.SIGTERM)
         return "terminated"
     if time.time() - float(cancel["terminated_at"]) >= terminate_s:
@@ -807,7 +791,7 @@ def _count_test_job(params: dict, reporter) -> dict:
         reporter.log(f"resuming from step {resumed_from}")
     while state["step"] < total:
         if reporter.should_stop():
-            write_json_atomic(checkpoint, state)
+            write_job_json(checkpoint, state)
             reporter.log(f"cancelled at step {state['step']}; checkpoint saved")
             return {"status": "cancelled", "step": state["step"]}
         time.sleep(step_seconds)
@@ -815,7 +799,7 @@ def _count_test_job(params: dict, reporter) -> dict:
         if fail_at is not None and step == int(fail_at):
             raise RuntimeError(f"count_test failed on purpose at step {step}")
         state = {"step": step, "sum_of_squares": state["sum_of_squares"] + step * step}
-        write_json_atomic(checkpoint, state)
+        write_job_json(checkpoint, state)
         reporter.progress(step, total, loss=1.0 / step, poi_fraction=1.0 - step / (2.0 * total))
     return {"status": "finished", "steps": total, "sum_of_squares": state["sum_of_squares"],
             "resumed_from": resumed_from}

@@ -1,5 +1,5 @@
 """The run's report: a Markdown page with the localisation table (the run's mode and any mode
-compared beside it, :mod:`.compare`), a sentence stating the measured difference, stage timings in
+compared beside it, :mod:`pipeline.runner.compare`), a sentence stating the measured difference, stage timings in
 pipeline order, PoI statistics and pictures (both modes' error CDFs and estimated trajectories in
 one plot, a contact sheet of novel views with their PoI masks over the renders)."""
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.atomic import save_image_atomic, write_text_atomic
-from .workspace import Workspace
+from ..workspace.workspace import Workspace
 
 
 def _read_json(path: Path) -> dict:

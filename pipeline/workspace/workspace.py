@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from ..core.atomic import write_json_atomic  # noqa: F401 (re-exported: stages write through it)
+from ..core.atomic import write_json_atomic
 from ..core.errors import InputError, StageError
 from .job import inherit_fds, process_alive
 
