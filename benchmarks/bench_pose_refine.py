@@ -10,6 +10,9 @@ overrides, so one SCR run can be refined with several settings (passes, referenc
         [--set evaluate.refine_reference=gaussian] [--limit 20] [--threads 2] [--out r.json]
 
 ``--from-csv``: only print what the evaluate stage wrote (eval/poses.csv of a run with refinement on).
+``--ablation-mode poi --seeds 0,1,2,3,4``: refine the heads of an ablation (``ablation/<mode>_s<seed>``)
+and write ``--out`` in the ablation file layout (``table``, ``paired``, ``runs``): mode ``poi`` is the
+SCR pose, ``poi_refine`` the refined one, paired by seed (negative = refinement better).
 Figures only, never assertions.
 """
 from __future__ import annotations
@@ -130,7 +133,11 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument("--from-csv", action="store_true", help="print eval/poses.csv of a refined evaluation only")
     ap.add_argument("--out", type=Path, help="write rows, summary and settings as JSON")
+    ap.add_argument("--ablation-mode", default=None, help="refine ablation/<mode>_s<seed>/scr/head.pt for --seeds")
+    ap.add_argument("--seeds", default="0,1,2,3,4")
     a = ap.parse_args(argv)
+    if a.ablation_mode:
+        return ablation(a)
     if a.from_csv:
         rows, summary = from_csv(a.workspace)
         settings = None
@@ -141,6 +148,48 @@ def main(argv=None) -> int:
         a.out.write_text(json.dumps({"workspace": str(a.workspace), "head": str(a.head or ""), "settings": settings,
                                      "summary": summary,
                                      "rows": rows}, indent=1, default=float))
+        print(f"wrote {a.out}")
+    return 0
+
+
+def _eval_of(summary: dict, which: str) -> dict:
+    return {"median_translation_cm": summary[f"median_cm_{which}"], "median_rotation_deg": summary[f"median_deg_{which}"],
+            "recall_5cm_5deg": summary[f"recall_5cm_5deg_{which}"]}
+
+
+def ablation(a) -> int:
+    """Each seed's head refined; the runs, table and paired differences in the ablation layout."""
+    from pipeline.core.atomic import write_json_atomic
+    from pipeline.runner.ablation import paired_differences, summarise
+    from pipeline.runner.benchmark import machine_description
+    from pipeline.scr.precision import precision_name
+
+    mode, runs, settings = a.ablation_mode, {}, None
+    for seed in [int(x) for x in a.seeds.split(",") if x.strip()]:
+        sub = a.workspace / "ablation" / f"{mode}_s{seed}"
+        head = sub / "scr" / "head.pt"
+        saved = json.loads((a.workspace / "config.json").read_text()).get("scr", {})
+        if not head.is_file() and saved.get("mode") == mode and int(saved.get("seed", 0)) == seed:
+            sub, head = a.workspace, a.workspace / "scr" / "head.pt"  # the workspace's own run is this one
+        if not head.is_file():
+            raise SystemExit(f"{head}: no trained head (run the ablation with --modes {mode} --seeds {seed} first)")
+        print(f"{mode} seed {seed}: {head}", flush=True)
+        rows, summary, settings = rerun(a.workspace, a.set, a.limit, a.threads, head)
+        _print(rows, summary)
+        train = {}
+        stored = sub / "eval" / "summary.json"
+        if stored.is_file():  # the ablation's own evaluation: the SCR pose rerun here should match it
+            train["stored_median_cm"] = json.loads(stored.read_text()).get("median_translation_cm")
+        runs[f"{mode}_s{seed}"] = {"mode": mode, "seed": seed, "eval": _eval_of(summary, "before"), "train": train}
+        runs[f"{mode}_refine_s{seed}"] = {"mode": f"{mode}_refine", "seed": seed, "eval": _eval_of(summary, "after"),
+                                          "train": {}, "refine": summary, "rows": rows}
+    out = {"what": f"test-time pose refinement of the {mode} heads of {a.workspace}, paired by seed",
+           "cpu": machine_description().get("cpu", "unknown"), "precision": precision_name("cpu", None), "threads": a.threads,
+           "settings": settings, "table": summarise(runs),
+           "paired": paired_differences(runs, reference=f"{mode}_refine"), "runs": runs}
+    print(json.dumps({"table": out["table"], "paired": out["paired"]}, indent=1, default=float))
+    if a.out:
+        write_json_atomic(a.out, json.loads(json.dumps(out, default=float)))
         print(f"wrote {a.out}")
     return 0
 
