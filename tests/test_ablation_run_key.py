@@ -138,3 +138,27 @@ def test_a_thread_share_below_one_is_refused_before_anything_runs(tmp_path):
                                "--threads", bad], cwd=root, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and "--threads" in proc.stderr and "at least 1" in proc.stderr, proc.stderr
         assert not (tmp_path / "ws").exists()
+
+
+def test_an_ablation_of_more_seeds_tables_the_stored_runs_of_the_same_settings(tmp_path, monkeypatch):
+    """``ablation --seeds 1`` after ``--seeds 0``: ablation.json and the table hold both seeds; runs
+    stored for other settings stay out of the table."""
+    from pipeline.runner import ablation
+
+    ws = stage_workspace(tmp_path)
+    cfg = {"scr": {"iterations": 10}, "evaluate": {"ransac": "poselib"}}
+    # stand-ins for the stages (the real ablation runs end to end in test_engine_ray.py); what this
+    # test asserts is which results the table holds
+    monkeypatch.setattr(ablation, "run_upstream", lambda *a, **k: None)
+    monkeypatch.setattr(ablation.train_stage, "job", lambda ctx: {"seconds": 1.0})
+    monkeypatch.setattr(ablation.evaluate_stage, "job", lambda ctx: {
+        "median_translation_cm": 2.0 + ctx.config["scr"]["seed"], "median_rotation_deg": 1.0, "recall_5cm_5deg": 1.0})
+    ablation.run_ablation(ws.root, cfg, modes=("base",), seeds=(0,))
+    ablation.run_ablation(ws.root, cfg, modes=("base",), seeds=(1,))
+    data = json.loads((ws.root / "ablation" / "ablation.json").read_text())
+    assert sorted(data["runs"]) == ["base_s0", "base_s1"]
+    assert data["table"]["base"]["seeds"] == 2 and data["table"]["base"]["t_cm_mean"] == 2.5
+    other = {**cfg, "scr": {"iterations": 20}}
+    ablation.run_ablation(ws.root, other, modes=("base",), seeds=(1,))  # another setting: a new table
+    data = json.loads((ws.root / "ablation" / "ablation.json").read_text())
+    assert sorted(data["runs"]) == ["base_s1"] and data["table"]["base"]["seeds"] == 1

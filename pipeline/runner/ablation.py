@@ -2,7 +2,8 @@
 
 base (mapping only), poa (all novel pixels), por (random novel pixels, as many as PoI keeps for the
 same seed), poi (the filter). Each run trains and evaluates in ``ablation/<mode>_s<seed>/`` and the
-table (mean and spread over seeds) goes to ``ablation/ablation.md`` and ``ablation.json``.
+table (mean and spread over seeds) goes to ``ablation/ablation.md`` and ``ablation.json``, with every
+stored run that is current for the same settings (an ablation of more seeds adds to the table).
 """
 from __future__ import annotations
 
@@ -74,6 +75,11 @@ def run_ablation(workspace, cfg: dict, modes=MODES, seeds=(0, 1, 2), engine=None
     tasks = ablation_tasks(ws, cfg, modes, seeds, threads)
     done = (engine or LocalEngine()).run(tasks, root=ws.root / "ablation")
     results = {t.name: done[t.name] for t in tasks if t.name != UPSTREAM and done[t.name] is not None}
+    earlier = stored_current_runs(ws, cfg, skip=results)
+    if earlier:
+        print(f"[ablation] the table also holds {len(earlier)} stored run(s) of these settings and views: "
+              f"{', '.join(earlier)}", flush=True)
+    results = {**results, **earlier}
     table = summarise(results)
     paired = paired_differences(results)
     write_json_atomic(ws.root / "ablation" / "ablation.json", {"runs": results, "table": table, "paired": paired})
@@ -162,6 +168,32 @@ def run_one(workspace, cfg: dict, mode: str, seed: int, threads: int | None = No
     write_json_atomic(done, result)
     reporter.status.finish()
     return result
+
+
+def stored_current_runs(ws: Workspace, cfg: dict, skip=()) -> dict:
+    """The results under ``ablation/*/result.json`` that are current for ``cfg`` (same settings and
+    views, :func:`run_key`) and not in ``skip``: an ablation of seeds 1-4 after one of seed 0 tables
+    all five instead of forgetting seed 0. A por run's key carries poi's kept count of its seed."""
+    found = {}
+    for path in sorted((ws.root / "ablation").glob("*_s*/result.json")):
+        try:
+            stored = json.loads(path.read_text())
+            mode, seed = stored["mode"], int(stored["seed"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not a whole result: a run that did not finish
+        name = f"{mode}_s{seed}"
+        if name in skip or name != path.parent.name or mode not in MODES:
+            continue
+        kept = None
+        if mode == "por":
+            poi_path = ws.root / "ablation" / f"poi_s{seed}" / "result.json"
+            poi = skip.get(f"poi_s{seed}") if hasattr(skip, "get") else None
+            if poi is None and poi_path.is_file():
+                poi = json.loads(poi_path.read_text())
+            kept = (poi or {}).get("train", {}).get("poi_kept")
+        if stored.get("key") == run_key(ws, _run_config(cfg, mode, seed, kept)):
+            found[name] = stored
+    return found
 
 
 def run_key(ws: Workspace, run_cfg: dict) -> str:
