@@ -245,11 +245,12 @@ SCHEMA: dict[str, Key] = {
                                   min=1, max=3, optional=True),
     "evaluate.refine_min_inliers": Key(int, 50, "a refined pose is accepted only with more PnP inliers than this",
                                        min=4, optional=True),
-    "evaluate.refine_max_shift": Key(float, 0.1, "... and a camera centre at most this far from the SCR pose's, as a "
-                                     "share of the matched surface's median depth (scale-free: 0.1 m at 1 m, 2 m at "
-                                     "20 m; docs/refine.md)", gt=0, optional=True),
-    "evaluate.refine_max_shift_deg": Key(float, 5.0, "... and a rotation at most this far from the SCR pose's (deg)",
-                                         gt=0, optional=True),
+    "evaluate.refine_max_shift": Key(float, 0.5, "... and a camera centre at most this far from the SCR pose's, as a "
+                                     "share of the matched surface's median depth (scale-free: 0.5 m at 1 m); wide "
+                                     "enough for the SCR poses refinement measurably rescues (docs/refine.md)",
+                                     gt=0, optional=True),
+    "evaluate.refine_max_shift_deg": Key(float, 20.0, "... and a rotation at most this far from the SCR pose's (deg; "
+                                         "as wide, for the same reason)", gt=0, optional=True),
     "evaluate.refine_threshold": Key(float, 3.0, "refinement's PnP-RANSAC inlier threshold (px at the working height)",
                                      gt=0, optional=True),
     "evaluate.refine_height": Key(int, 480, "refinement's working image height (px; the query's when smaller), "
