@@ -35,6 +35,23 @@ def test_run_key_follows_the_scr_settings_the_evaluation_and_the_rendered_views(
     assert run_key(ws, _run_config(cfg, "base", 0, None)) != base
 
 
+def test_a_refined_evaluation_follows_the_gaussian_model(tmp_path):
+    """With evaluate.refine = "render" a run's figures also come from the Gaussian model (the reference
+    views): a new model makes every stored result stale, base's too; without it the model is not read."""
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir(parents=True, exist_ok=True)
+    for stage in ("capture", "gaussians", "render"):
+        ws.update_stage(stage, output_key=f"{stage}-1")
+    plain = {"scr": {"iterations": 10}, "evaluate": {"ransac": "poselib", "refine": "none"}}
+    refined = {"scr": {"iterations": 10}, "evaluate": {"ransac": "poselib", "refine": "render"}}
+    keys = {(c, m): run_key(ws, _run_config(cfg, m, 0, None))
+            for c, cfg in (("plain", plain), ("refined", refined)) for m in ("base", "poi")}
+    ws.update_stage("gaussians", output_key="gaussians-2")  # the model trained again; the views kept (say)
+    for (c, m), key in keys.items():
+        cfg = plain if c == "plain" else refined
+        assert (run_key(ws, _run_config(cfg, m, 0, None)) == key) == (c == "plain"), (c, m)
+
+
 def stage_workspace(tmp_path) -> Workspace:
     """A workspace whose capture and render stages are recorded, with the folders a run links."""
     ws = Workspace(tmp_path / "ws")

@@ -200,8 +200,11 @@ def run_key(ws: Workspace, run_cfg: dict) -> str:
     """What one run's result depends on: its SCR and evaluation settings and the results of the
     stages its training reads (train_stage.dependencies: the capture, and the rendered views except
     for base, which trains on the mapping views alone; so switching the refiner reruns every mode
-    but base). A stored result with another key is stale and runs again."""
-    return _key_over(ws, run_cfg, train_stage.dependencies(run_cfg))
+    but base), and of those its evaluation reads (the Gaussian model, when the poses are refined).
+    A stored result with another key is stale and runs again."""
+    stages = train_stage.dependencies(run_cfg)
+    stages += tuple(s for s in evaluate_stage.dependencies(run_cfg) if s not in stages + ("train",))
+    return _key_over(ws, run_cfg, stages)
 
 
 def legacy_run_key(ws: Workspace, run_cfg: dict) -> str:
