@@ -9,7 +9,8 @@ About 9 minutes on 2 idle cores (docs/results.md, "The demo room"). Measured on 
 16 queries within 10 cm / 5 deg; base 3.6-3.8 cm (benchmarks/results/demo_sparse_seeds.json). The
 bounds below leave room for the float rounding that moves a median by up to a centimetre, and stay
 far below what the former presets gave (poi 6.2-7.1 cm on seeds 0-2) or a broken stage gives (the
-former procedural room: 34.8 cm; a head that did not learn: metres).
+former procedural room: 34.8 cm; a head that did not learn: metres). The main figures are the refined
+poses' (evaluate.refine, the default); the SCR pose's stay beside them (``*_before``).
 """
 from __future__ import annotations
 
@@ -49,3 +50,9 @@ def test_the_demo_localises_its_queries_and_reports_both_modes(tmp_path):
         cells = [c.strip() for c in row.split("|")[1:-1]]
         assert cells[1] == "16" and cells[2] == f"{s['median_translation_cm']:.2f}", row
         assert f"{100 * s['recall_10cm_5deg']:.1f} %" in cells, row
+    # the default pose refinement: on the preset's 5 seeds every query accepted, 2.78 -> 0.61 cm
+    # (docs/refine.md); the bounds leave room for another CPU's SCR poses
+    assert poi["refine"]["accepted"] >= 12 and poi["median_translation_cm"] < 2.0, poi
+    for s in (poi, base):
+        assert s["median_translation_cm"] < s["median_translation_cm_before"], s
+    assert "Test-time refinement (`evaluate.refine`) was accepted" in report

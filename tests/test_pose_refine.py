@@ -294,10 +294,10 @@ def test_settings_are_the_schemas_evaluate_keys():
         RefineSettings.from_config({"refine_passes": 4})
     with pytest.raises(ConfigError, match="evaluate.refine"):
         validate_config({"evaluate": {"refine": "always"}})
-    cfg = build_config(overrides=["evaluate.refine=render"])
-    assert cfg["evaluate"]["refine"] == "render" and "refine" not in build_config()["evaluate"]  # off, and unset
-    assert dependencies(build_config()) == ("capture", "train")
-    assert dependencies(cfg) == ("capture", "train", "gaussians")  # the refinement renders the model
+    off = build_config(overrides=["evaluate.refine=none"])
+    assert off["evaluate"]["refine"] == "none" and "refine" not in build_config()["evaluate"]  # on, and unset
+    assert dependencies(off) == ("capture", "train")
+    assert dependencies(build_config()) == ("capture", "train", "gaussians")  # the refinement renders the model
 
 
 def _estimates():
@@ -360,7 +360,7 @@ def test_the_report_shows_before_and_after(tmp_path):
     evaluate(est, gt, ws.eval_dir, refined=refined)
     report = write_report(ws, build_config(overrides=["evaluate.refine=render"])).read_text()
     rows = [line for line in report.splitlines() if line.startswith("| poi")]
-    assert [r.split("|")[1].strip() for r in rows] == ["poi (default), refined", "poi (default), before refinement"]
+    assert [r.split("|")[1].strip() for r in rows] == ["poi (default)", "poi (default), before refinement"]
     assert "| 1.00 |" in rows[0] and "| 3.00 |" in rows[1] and "2 of 3, 0.40 s" in rows[0]
     assert "accepted for 2 of 3 queries: median 3.00 -> 1.00 cm" in report
     assert (ws.report_dir / "localisation.png").is_file() and "before and after refinement" in report

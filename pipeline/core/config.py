@@ -234,9 +234,10 @@ SCHEMA: dict[str, Key] = {
     "evaluate.ransac": Key(str, "poselib", "PnP RANSAC solver of the localisation; poselib measured more accurate "
                            "than cv2 USAC (docs/scr.md)", choices=("cv2", "poselib")),
     # evaluate.refine*: test-time pose refinement against a view made at the SCR pose (pipeline/scr/pose_refine.py)
-    "evaluate.refine": Key(str, "none", "after SCR + PnP, refine each query's pose: render (a view with depth made at "
-                           "the SCR pose, matched with XFeat, PnP-RANSAC again) or none; off until measured "
-                           "(docs/refine.md)", choices=("none", "render"), optional=True),
+    "evaluate.refine": Key(str, "render", "after SCR + PnP, refine each query's pose: render (a view with depth made "
+                           "at the SCR pose, matched with XFeat, PnP-RANSAC again; measured 2-10x lower median error "
+                           "on every setting, docs/refine.md) or none (SCR's pose)", choices=("none", "render"),
+                           optional=True),
     "evaluate.refine_reference": Key(str, "warp", "refinement's reference view: warp (the nearest mapping photos through "
                                      "the Gaussian depth, the Gaussian render where no photo sees; the warp refiner's "
                                      "default options) or gaussian (the Gaussian render alone)",

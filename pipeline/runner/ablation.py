@@ -228,6 +228,8 @@ def comparable(data: dict) -> dict:
         run.pop("key", None)
         run["train"].pop("seconds", None)
         run["eval"].pop("mean_seconds", None)
+        for key in ("mean_seconds", "median_seconds", "max_seconds"):  # the refinement's timings
+            (run["eval"].get("refine") or {}).pop(key, None)
     for entry in data["table"].values():
         entry.pop("train_s_mean", None)
     return data

@@ -8,6 +8,7 @@ job (torch).
 """
 from __future__ import annotations
 
+from ..core.config import SCHEMA
 from ..core.errors import StageError
 from .base import Stage, StageContext, load_capture, run_in_job
 from .train import scr_config
@@ -16,7 +17,7 @@ PHOTO_CACHE = 16  # mapping photos kept in memory for the refinement's warp (the
 
 
 def refine_method(cfg: dict) -> str:
-    return (cfg.get("evaluate") or {}).get("refine") or "none"
+    return (cfg.get("evaluate") or {}).get("refine") or SCHEMA["evaluate.refine"].default
 
 
 def pose_refiner(ws, cfg: dict, capture, sc=None):

@@ -145,7 +145,7 @@ def before_refinement(run: dict) -> dict | None:
     refine = (run.get("summary") or {}).get("refine")
     if not refine or not run.get("poses_path"):
         return None
-    return {"label": run["label"].removesuffix(", refined") + ", before refinement", "summary": refine["before"],
+    return {"label": run["label"] + ", before refinement", "summary": refine["before"],
             "poses": read_poses(run["poses_path"], before=True)}
 
 
@@ -313,14 +313,14 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
     runs = []
     before = None
     if summary and (ws.eval_dir / "poses.csv").is_file():
-        runs.append({"label": _mode_label(cfg["scr"].get("mode")) + (", refined" if summary.get("refine") else ""),
+        runs.append({"label": _mode_label(cfg["scr"].get("mode")),  # the final poses: refined when refinement ran (its column says)
                      "summary": summary, "train": train, "poses": read_poses(ws.eval_dir / "poses.csv"),
                      "poses_path": ws.eval_dir / "poses.csv"})
         before = before_refinement(runs[0])
         for mode, sub_root in current_comparisons(ws, cfg).items():
             sub = Workspace(sub_root)
             sub_summary = _read_json(sub.eval_dir / "summary.json")
-            runs.append({"label": _mode_label(mode) + (", refined" if sub_summary.get("refine") else ""),
+            runs.append({"label": _mode_label(mode),
                          "summary": sub_summary,
                          "train": sub.stage_entry("train").get("summary", {}),
                          "poses": read_poses(sub.eval_dir / "poses.csv"), "workspace": sub_root})
