@@ -51,7 +51,10 @@ def run_addon_script(body: str, tmp_path: Path, *, block_openexr: bool = False, 
     proc = subprocess.run([python, str(script), *map(str, args)], env=env, capture_output=True, text=True,
                           timeout=timeout, cwd=tmp_path)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
+    # bpy 5.3.1's module once crashed (SIGSEGV) while Python shut down, after the epilogue had printed the
+    # whole result (1 of 3 fresh-clone runs of the native-splat test): a crash at exit, not in the script
+    exit_crash = proc.returncode == -11 and lines and '"openexr_loaded"' in lines[-1]
+    if (proc.returncode != 0 and not exit_crash) or not lines:
         raise AssertionError(f"exit {proc.returncode}\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
     result = json.loads(lines[-1][7:])
     result["_stderr"] = proc.stderr
