@@ -178,6 +178,10 @@ SCHEMA: dict[str, Key] = {
                               "pixels' errors at that iteration (running average over batches), and the gate opens "
                               "at warmup_fraction; null: the fixed tau_r", gt=0, max=1, nullable=True,
                               optional=True),
+    "scr.gate_rule": Key(str, "first", "PoI: when a novel pixel leaves the set: first (the paper's: at its first "
+                         "failed check once the gate is open) or majority (once its failed checks outnumber its "
+                         "passed ones by two: a pixel as consistent as a median mapping pixel stays however long "
+                         "it trains; docs/scr.md)", choices=("first", "majority"), optional=True),
     "scr.warmup_fraction": Key(float, 0.3, "PoI gate: opens at the first iteration past this share of the run at "
                                "which the mapping median error is below tau_r", min=0, max=1, optional=True),
     "scr.gate_latest_fraction": Key(float, 0.8, "PoI gate: opens at this share of the run at the latest (and says "

@@ -6,7 +6,9 @@ of the mapping pixels' median error (and of a quantile of it), opens the gate at
 iteration from ``earliest`` on at which that median is under the threshold (at ``latest`` in any
 case), and from then on every novel entry seen in a batch whose prediction fails
 ``G = valid and reprojection error < tau`` (error under its own novel camera, in working-resolution
-pixels) leaves the set for good. ``tau`` is ``tau_r``, or (``tau_quantile``, ``scr.tau_r_quantile``)
+pixels) leaves the set for good (``rule = "first"``, the paper's), or (``rule = "majority"``) once
+its failed checks outnumber its passed ones by ``MAJORITY_MARGIN``, so that a cell whose median
+error is under the threshold stays however often it is checked. ``tau`` is ``tau_r``, or (``tau_quantile``, ``scr.tau_r_quantile``)
 the larger of ``tau_r`` and that quantile of the mapping pixels' errors, so a novel pixel is judged
 against what the mapping pixels achieve. Mapping entries are never filtered. Modes (``MODES``):
 
@@ -26,6 +28,11 @@ import torch
 from ..core.errors import InputError
 
 MODES = ("base", "poa", "por", "poi")
+RULES = ("first", "majority")
+# majority: a cell leaves when its failures minus its passes reach this; 2 rather than 1 so that a
+# single unlucky first check does not decide (a cell failing a share p < 1/2 of its checks is
+# rejected with probability about (p / (1 - p)) ** 2 however long it trains).
+MAJORITY_MARGIN = 2
 
 
 def _running(average: float, value: float) -> float:
@@ -40,9 +47,12 @@ class PoIFilter:
 
     def __init__(self, is_novel: torch.Tensor, mode: str = "poi", tau_r: float = 10.0, earliest: int = 0,
                  por_count: int | None = None, seed: int = 0, hold_until_gate: bool = False,
-                 latest: int | None = None, tau_quantile: float | None = None):
+                 latest: int | None = None, tau_quantile: float | None = None, rule: str = "first"):
         if mode not in MODES:
             raise InputError("mode", f"unknown mode {mode!r}; choose one of {MODES}")
+        if rule not in RULES:
+            raise InputError("gate_rule", f"unknown gate rule {rule!r}; choose one of {RULES}")
+        self.rule = rule
         self.mode, self.tau_r = mode, float(tau_r)
         self.earliest = int(earliest)
         self.latest = max(self.earliest, int(latest)) if latest is not None else self.earliest
@@ -58,6 +68,7 @@ class PoIFilter:
                                             "(no novel views, or every pixel below the opacity threshold)")
         self.active = torch.ones(len(is_novel), dtype=torch.bool)
         self.rejected_at = torch.full((len(is_novel),), -1, dtype=torch.int32)
+        self.tally = torch.zeros(len(is_novel), dtype=torch.int16)  # majority: failures minus passes
         novel_idx = torch.nonzero(self.is_novel).flatten()
         if mode == "base":
             self.active[novel_idx] = False
@@ -134,7 +145,13 @@ class PoIFilter:
         if not self.filtering:
             return 0
         tau = self.tau_r if tau is None else float(tau)
-        fail = self.is_novel[batch] & self.active[batch] & ~(valid & (errors < tau))
+        judged = self.is_novel[batch] & self.active[batch]
+        fail = judged & ~(valid & (errors < tau))
+        if self.rule == "majority":
+            # a cell drawn twice in one batch counts twice (index_add_ sums duplicates)
+            vote = torch.where(fail, 1, -1).to(torch.int16)[judged]
+            self.tally.index_add_(0, batch[judged], vote)
+            fail = judged & (self.tally[batch] >= MAJORITY_MARGIN)
         idx = batch[fail].unique()
         if len(idx):
             self.active[idx] = False
@@ -165,6 +182,7 @@ class PoIFilter:
 
     def state(self) -> dict:
         return {"active": self.active.clone(), "rejected_at": self.rejected_at.clone(), "gate_at": self.gate_at,
+                "tally": self.tally.clone(),
                 "mapping_median": self.mapping_median, "mapping_quantile": self.mapping_quantile}
 
     def load_state(self, state: dict) -> None:
@@ -173,6 +191,7 @@ class PoIFilter:
         beside the filter's state (the caller merges them in: scr/train.py)."""
         self.active = state["active"].clone()
         self.rejected_at = state["rejected_at"].clone()
+        self.tally = state["tally"].clone() if "tally" in state else torch.zeros_like(self.tally)
         if "gate_at" in state:
             self.gate_at = None if state["gate_at"] is None else int(state["gate_at"])
         elif "warmup" in state:

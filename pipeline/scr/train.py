@@ -60,6 +60,7 @@ class SCRConfig:
     # set: the gate's threshold is max(tau_r, this quantile of the mapping pixels' errors), a running
     # average over batches, so novel pixels are judged against the mapping pixels at that point
     tau_r_quantile: float | None = _d("tau_r_quantile")
+    gate_rule: str = _d("gate_rule")
     # The gate opens at the first iteration past warmup_fraction * iterations at which the mapping
     # pixels' median reprojection error (running average over batches) is below tau_r: before that
     # the head cannot tell a bad novel pixel from its own error, and a gate opened on a fixed
@@ -142,6 +143,8 @@ def _config_key(cfg: SCRConfig, views_key: str) -> str:
         d.pop("depth_weight", None)  # the RGB-only runs keep the buffers and checkpoints they had
     if d.get("tau_r_quantile") is None:
         d.pop("tau_r_quantile", None)  # the fixed gate's runs keep their keys
+    if d.get("gate_rule") == "first":
+        d.pop("gate_rule")  # and the paper's rule's
     if d.get("w_decay_from") == "start":
         d.pop("w_decay_from")  # so do the runs of the paper's decay, from before the option
     return hashlib.sha256(json.dumps([d, views_key], sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -236,7 +239,7 @@ def gate_filter(cfg: SCRConfig, is_novel: torch.Tensor) -> PoIFilter:
     return PoIFilter(is_novel, cfg.mode, cfg.tau_r, earliest, cfg.por_count, cfg.seed,
                      hold_until_gate=cfg.hold_novel_until_gate,
                      latest=max(earliest, int(cfg.gate_latest_fraction * cfg.iterations)),
-                     tau_quantile=cfg.tau_r_quantile)
+                     tau_quantile=cfg.tau_r_quantile, rule=cfg.gate_rule)
 
 
 def decay_start(cfg: SCRConfig, filt: PoIFilter, iteration: int) -> int:
