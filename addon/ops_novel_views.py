@@ -35,6 +35,8 @@ def _bnv_or_report(operator):
         return None
 
 STRATEGY_ITEMS = [
+    ("auto", "Auto", "Picked from the mapping cameras: Fisher for a sparse set (with a Gaussian model), Gaps for "
+                     "a path with gaps, Neighbourhood otherwise"),
     ("neighbourhood", "Neighbourhood", "Dense captures: interpolate between neighbouring poses and perturb"),
     ("gaps", "Gaps", "Captures with holes in their path: fill the longest jumps between consecutive cameras "
                      "(name order)"),
@@ -116,7 +118,10 @@ class POI_OT_novel_sample(bpy.types.Operator):
         if bnv is None:
             return {"CANCELLED"}
         props = context.scene.poi_novel_views
-        settings = props.sampling_settings()
+        settings, why = bnv.resolve_auto_strategy(context.scene, props.sampling_settings(),
+                                                  bpy.path.abspath(props.model_path))
+        if why:
+            self.report({"INFO"}, f"Auto: {settings.strategy} ({why})")
         if settings.strategy == "fisher":
             workdir = os.path.join(bpy.path.abspath(props.jobs_dir), f"fisher-{time.strftime('%Y%m%d-%H%M%S')}")
             status = bnv.start_fisher_job(context.scene, props, settings, bpy.path.abspath(props.model_path),
@@ -270,14 +275,14 @@ class POI_PT_novel_views(SidebarPanel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(props, "count")
         col.prop(props, "seed")
-        if props.strategy == "fisher":
+        if props.strategy in ("fisher", "auto"):
             col.label(text="Gaussian Model (.ply)")
             col.prop(props, "model_path", text="")
             col.prop(props, "candidates")
             col.label(text="Jobs Folder")
             col.prop(props, "jobs_dir", text="")
         col = layout.column(align=True)
-        if "gaps" in props.strategy:
+        if "gaps" in props.strategy or props.strategy == "auto":
             col.prop(props, "gap_factor")
         if props.strategy != "gaps":
             col.prop(props, "neighbours")

@@ -291,6 +291,28 @@ def test_the_panel_offers_every_strategy_the_pipeline_has(ui_scene):
     assert props.sampling_settings().strategy == "gaps+neighbourhood"
 
 
+def test_auto_samples_the_strategy_it_names_and_picks_fisher_only_with_a_model(ui_scene, tmp_path):
+    """Strategy Auto on the 10 kitchen cameras: without a Gaussian model file Fisher cannot run, so the
+    set is judged as a path (evenly spaced: neighbourhood) and sampled so; with a model file it is
+    a sparse set (Fisher, which the operator runs as a background job)."""
+    import bpy
+    from dataclasses import replace
+
+    scene = ui_scene
+    props = scene.poi_novel_views
+    props.strategy, props.model_path = "auto", ""
+    settings, why = bnv.resolve_auto_strategy(scene, props.sampling_settings(), "")
+    assert settings.strategy == "neighbourhood" and why.startswith("10 anchors on a path without gaps"), why
+    assert bpy.ops.poi.novel_sample() == {"FINISHED"}
+    expected = sample_novel_views(bnv.scene_capture(scene), replace(props.sampling_settings(), strategy="neighbourhood"))
+    np.testing.assert_allclose([bnv.view_from_camera_object(o, scene).t for o in bnv.novel_camera_objects(scene)],
+                               [v.t for v in expected], atol=1e-5)
+    model = tmp_path / "model.ply"
+    model.write_bytes(b"ply\n")  # only its presence is read here; the Fisher job reads it
+    settings, why = bnv.resolve_auto_strategy(scene, props.sampling_settings(), str(model))
+    assert settings.strategy == "fisher" and why == "10 anchors, a sparse set (under 20)", why
+
+
 @pytest.mark.blender_binary
 def test_panel_operators_under_blender_3_4(tmp_path):
     """Debian's Blender 3.4 (legacy add-on): the UI registers and samples with the venv's numpy."""

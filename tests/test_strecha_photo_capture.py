@@ -21,7 +21,8 @@ pytestmark = pytest.mark.slow  # end to end: left out of `scripts/test.sh --quic
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "benchmarks" / "strecha_entry.toml"
-SMALL = ["--set", "gaussians.iterations=150", "--set", "gaussians.max_side=160", "--set", "novel.count=4",
+# novel.strategy = auto (the config names fisher): auto's pick runs end to end on a photo capture
+SMALL = ["--set", "novel.strategy=auto", "--set", "gaussians.iterations=150", "--set", "gaussians.max_side=160", "--set", "novel.count=4",
          "--set", "scr.iterations=250", "--set", "scr.buffer.target_entries=16000"]
 
 
@@ -51,6 +52,15 @@ def test_every_third_photo_is_a_query_and_3dgs_starts_from_the_sparse_points(ent
     g = m["gaussians"]["summary"]
     # held out on the queries: measured 20.6 dB at this size (150 iterations, 160 px; Zen 5)
     assert g["gaussians"] >= 2509 and g["heldout"]["views"] == 3 and g["heldout"]["psnr"] > 16.0, g
+
+
+def test_auto_places_the_novel_views_of_seven_photos_by_fisher_and_the_report_says_why(entry):
+    ws, m, _ = entry
+    s = m["sample"]["summary"]
+    assert s["strategy"] == "fisher" and s["novel"] == 4, s
+    assert s["strategy_reason"] == "7 anchors, a sparse set (under 20)", s
+    report = (ws / "report" / "report.md").read_text()
+    assert "Novel views: 4, placed by `fisher` (novel.strategy = auto: 7 anchors, a sparse set (under 20))." in report
 
 
 def test_novel_views_are_warped_photos_through_the_gaussian_depth(entry):

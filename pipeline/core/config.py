@@ -103,8 +103,10 @@ SCHEMA: dict[str, Key] = {
     "novel.strategy": Key(str, "neighbourhood", "neighbourhood: perturbed interpolations between nearby anchors; "
                           "gaps: along the longest jumps of the anchors' path (capture order), where it left a "
                           "gap; gaps+neighbourhood: half of each; fisher: the candidates that add the most "
-                          "information (docs/novel_views.md)",
-                          choices=("neighbourhood", "gaps", "gaps+neighbourhood", "fisher")),
+                          "information; auto: fisher for fewer than 20 anchors, gaps where the path's gaps make up "
+                          "a tenth of its length, neighbourhood otherwise, as on the measured settings "
+                          "(docs/novel_views.md)",
+                          choices=("auto", "neighbourhood", "gaps", "gaps+neighbourhood", "fisher")),
     "novel.anchors": Key(str, "mapping", "poses to sample around: mapping; query (the paper's dense protocol, which "
                          "starts from the evaluation poses: for benchmarks only); or a views.json / COLMAP model "
                          "folder of user poses"),

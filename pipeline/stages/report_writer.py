@@ -344,6 +344,11 @@ def write_report(ws: Workspace, cfg: dict) -> Path:
                   f"Mode `{train.get('mode')}`: {train.get('poi_kept')} of {train.get('novel_total')} novel pixels "
                   f"(feature cells) kept ({100 * float(train.get('poi_fraction') or 0):.1f} %), "
                   f"{train.get('iterations')} iterations."]
+    sampled = stages.get("sample", {}).get("summary", {})
+    if sampled.get("strategy"):
+        lines += ["", f"Novel views: {sampled.get('novel')}, placed by `{sampled['strategy']}`"
+                      + (f" (novel.strategy = auto: {sampled['strategy_reason']})." if sampled.get("strategy_reason")
+                         else ".")]
     g = stages.get("gaussians", {}).get("summary", {})
     if g.get("heldout"):
         lines += ["", f"Gaussian model: {g.get('gaussians')} Gaussians; held-out PSNR "

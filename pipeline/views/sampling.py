@@ -16,6 +16,10 @@ Four strategies (see ../shared/notes/method.md):
   picked greedily by FisherRF's expected information gain (:mod:`.fisher`, needs torch and a
   Gaussian model).
 
+* ``"auto"``: one of the above picked from the anchors alone (:func:`choose_strategy`): Fisher for
+  a sparse set, gaps for a path with gaps, neighbourhood otherwise -- the choice each measured
+  setting of docs/results.md made.
+
 Every strategy keeps only poses that pass :class:`ViewConstraints`: camera centre inside a box
 (camera-centre box plus a margin, or a user box), a minimum distance to the geometry in view
 (sparse-point depth, or rendered depth with a model), and a minimum coverage (the share of the
@@ -36,7 +40,15 @@ from ..core.config import SCHEMA, check_value, schema_default
 from ..core.errors import InputError
 from .common import progress_bar, render_camera, views_from_json, views_to_json  # noqa: F401 (re-exported)
 
-STRATEGIES = ("neighbourhood", "gaps", "gaps+neighbourhood", "fisher")
+STRATEGIES = ("auto", "neighbourhood", "gaps", "gaps+neighbourhood", "fisher")
+# auto: fewer anchors than this make a sparse set (Fisher). The measured sparse settings have 7-13
+# (Strecha's photo captures, redkitchen's 10 frames); the demo room's 24 views and redkitchen's
+# 260 are dense and were measured with neighbourhood views.
+AUTO_SPARSE_ANCHORS = 20
+# auto: a path whose gaps (novel.gap_factor) make up at least this share of its length has gaps.
+# redkitchen with query runs: 17 % (gap views measured better than neighbourhood ones there);
+# with every 8th frame a query: 1.2 % (one sequence seam).
+AUTO_GAP_SHARE = 0.10
 NOVEL_NAME_FORMAT = "novel_{:05d}"
 # gaps: a view's random offset is at most this share of its gap's length (and at most
 # max_translation), its random turn at most this share of max_rotation_deg, so that the views
@@ -348,6 +360,24 @@ def path_gaps(anchors: list[View], gap_factor: float, rotation_weight: float) ->
     return idx, step[idx]
 
 
+def choose_strategy(anchors: list[View], gap_factor: float, rotation_weight: float,
+                    with_model: bool = True) -> tuple[str, str]:
+    """``novel.strategy = "auto"``: the strategy for these anchors and why, in a line. Without a
+    Gaussian model (``with_model`` false) Fisher cannot run, and a sparse set is judged as a path."""
+    if len(anchors) < AUTO_SPARSE_ANCHORS and with_model:
+        return "fisher", f"{len(anchors)} anchors, a sparse set (under {AUTO_SPARSE_ANCHORS})"
+    C, Q = _centres_quats(anchors)
+    total = float(_pose_distance(np.linalg.norm(np.diff(C, axis=0), axis=1), np.sum(Q[:-1] * Q[1:], axis=1),
+                                 rotation_weight).sum())
+    idx, length = path_gaps(anchors, gap_factor, rotation_weight)
+    share = float(length.sum()) / total if total > 0 else 0.0
+    if share >= AUTO_GAP_SHARE:
+        return "gaps", (f"{len(anchors)} anchors whose path has {idx.size} gaps, {100 * share:.0f} % of its "
+                        f"length (at least {100 * AUTO_GAP_SHARE:.0f} %)")
+    return "neighbourhood", (f"{len(anchors)} anchors on a path without gaps to fill ({100 * share:.0f} % of its "
+                             f"length in gaps, under {100 * AUTO_GAP_SHARE:.0f} %)")
+
+
 def sample_gap_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
                      gap_factor: float, rotation_weight: float, max_translation: float, max_rotation_deg: float,
                      max_tries: int, first_index: int = 0, source: str = "", progress: bool = False) -> list[View]:
@@ -406,6 +436,9 @@ def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors:
     anchors = list(anchors)
     if not anchors:
         raise InputError(source, "has no mapping cameras to sample novel views around")
+    if settings.strategy == "auto":
+        settings = replace(settings, strategy=choose_strategy(anchors, settings.gap_factor, settings.rotation_weight,
+                                                              with_model=model is not None)[0])
     if settings.strategy == "fisher" and model is None:
         raise InputError(source, "Fisher sampling needs a Gaussian model: train or load one first")
     wanted = settings.count - len(keep)
