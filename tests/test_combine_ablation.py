@@ -31,3 +31,26 @@ def test_combines_base_of_one_file_with_poi_of_another(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "combine_ablation.py"), str(out),
                           str(tmp_path / "missing.json:base")], capture_output=True, text=True)
     assert bad.returncode != 0 and "missing.json" in bad.stderr
+
+
+def test_renames_a_variant_and_compares_the_scr_poses_before_refinement(tmp_path):
+    """Two workspaces' poi runs (the paper's gate and a variant) side by side, on the SCR poses."""
+    def refined(mode, seed, t_scr):
+        r = _run(mode, seed, 0.5)
+        r["eval"].update(median_translation_cm_before=t_scr, median_rotation_deg_before=0.9,
+                         recall_5cm_5deg_before=0.5)
+        return r
+
+    a, b, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "out.json"
+    a.write_text(json.dumps({"runs": {f"poi_s{s}": refined("poi", s, t) for s, t in enumerate([3.0, 4.0])}}))
+    b.write_text(json.dumps({"runs": {f"poi_s{s}": refined("poi", s, t) for s, t in enumerate([2.0, 4.5])}}))
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "combine_ablation.py"), str(out),
+                           f"{a}:poi", f"{b}:poi=poi_majority", "--reference", "poi_majority", "--before"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert sorted(data["runs"]) == ["poi_majority_s0", "poi_majority_s1", "poi_s0", "poi_s1"]
+    assert data["figures"] == "SCR poses" and data["runs"]["poi_majority_s0"]["mode"] == "poi_majority"
+    assert data["runs"]["poi_s0"]["eval_refined"]["median_translation_cm"] == 0.5
+    assert data["table"]["poi_majority"]["t_cm_mean"] == pytest.approx(3.25)
+    assert data["paired"]["poi"]["differences_cm"] == pytest.approx([-1.0, 0.5])
