@@ -274,6 +274,32 @@ def test_ablation_modes_on_the_demo_workspace(demo):
     assert proc.stdout.index("[ablation] poi_s0") < proc.stdout.index("[ablation] base_s0")
 
 
+def test_ctrl_c_in_an_ablation_says_so_in_one_line_and_the_rerun_resumes(demo):
+    """The local ablation trains in its own process: Ctrl-C (SIGINT to its process group, as a
+    terminal sends it) ends it with exit status 130 and one line, no traceback, and the same
+    command then resumes the run from its checkpoint."""
+    ws, _ = demo
+    args = ["ablation", "--small", "--workspace", str(ws), "--modes", "poa", "--seeds", "5"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, str(RUN), *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    seen = ""
+    for line in proc.stdout:  # progress lines "[poa_s5] N/300 ...": past the first checkpoints (every 50)
+        seen += line
+        m = re.search(r"\[poa_s5\] (\d+)/300", line)
+        if m and int(m.group(1)) >= 120:
+            break
+    assert proc.poll() is None, seen[-3000:]
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, (out[-2000:], err[-2000:])
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted: finished stages"), err
+    resumed = run_cli(*args)
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-2000:]
+    assert re.search(r"\[poa_s5\] resumed from iteration (\d+)", resumed.stdout), resumed.stdout[-3000:]
+    assert json.loads((ws / "ablation" / "poa_s5" / "result.json").read_text())["train"]["iterations"] == 300
+
+
 def test_run_killed_during_scr_training_resumes_without_redoing_earlier_stages(demo):
     ws, _ = demo
     before = manifest(ws)

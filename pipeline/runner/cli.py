@@ -267,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
     except PoIError as exc:  # ConfigError included: one line, no traceback
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C in a command that trains in this process (ablation, bench)
+        print("interrupted: finished stages and runs are kept and a training stopped half-way resumes from its "
+              "last checkpoint; run the same command again to go on", file=sys.stderr)
+        return 130
 
 
 def _dispatch(args, argv=None) -> int:
