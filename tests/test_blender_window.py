@@ -108,7 +108,7 @@ def _step():
             RESULT["compositor"] = sorted(bpy.ops.poi.open_exr_in_compositor())
             RESULT["inspect"] = sorted(bpy.ops.poi.inspect_exr())
         RESULT["summary"] = scene.poi_exr.summary
-        scene.poi_novel_views.strategy = "gaps+neighbourhood"  # the screenshot shows both strategies' fields
+        scene.poi_novel_views.strategy = "auto"  # the screenshot shows the fields auto may use (every strategy's)
         RESULT["gap_factor"] = round(scene.poi_novel_views.gap_factor, 6)
         RESULT["openexr_loaded"] = sys.modules.get("OpenEXR") is not None
         for a in window.screen.areas:
@@ -332,7 +332,7 @@ def test_real_window_import_sample_open_workspace_screenshot(tmp_path, maupertui
     assert _differ(tmp_path / "blender_compositor.png", tmp_path / "blender_compositor_heat.png"), \
         f"the compositor's picture did not change with the View menu: {r}"
     assert not r["openexr_loaded"], r
-    assert r["gap_factor"] == 3.0, r  # the gaps+neighbourhood strategy in Blender 3.4's enum, its default from the schema
+    assert r["gap_factor"] == 3.0, r  # the auto strategy in Blender 3.4's enum, its default from the schema
     assert "Traceback" not in console, console[-4000:]
     assert shot.is_file() and shot.stat().st_size > 10000
 
