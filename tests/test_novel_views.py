@@ -237,7 +237,7 @@ def test_gaps_on_a_path_without_gaps_is_a_clear_error(kitchen):
 
 
 def test_bad_settings_are_rejected():
-    with pytest.raises(InputError, match=r"novel\.strategy: must be one of neighbourhood, gaps"):
+    with pytest.raises(InputError, match=r"novel\.strategy: must be one of auto, neighbourhood, gaps"):
         SamplingSettings(strategy="random").validate()
     with pytest.raises(InputError, match="box_min .* exceeds box_max"):
         SamplingSettings(box_min=(0, 0, 1), box_max=(1, 1, 0)).validate()
