@@ -281,8 +281,11 @@ def test_ctrl_c_in_an_ablation_says_so_in_one_line_and_the_rerun_resumes(demo):
     ws, _ = demo
     args = ["ablation", "--small", "--workspace", str(ws), "--modes", "poa", "--seeds", "5"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # SIGINT as a terminal leaves it (a test runner started in the background may ignore it, and an
+    # ignored signal is inherited)
     proc = subprocess.Popen([sys.executable, str(RUN), *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen = ""
     for line in proc.stdout:  # progress lines "[poa_s5] N/300 ...": past the first checkpoints (every 50)
         seen += line
