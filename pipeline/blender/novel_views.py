@@ -224,18 +224,14 @@ def resolve_auto_strategy(scene, settings: SamplingSettings, model_path="") -> t
     """``strategy = "auto"``: the settings with the strategy :func:`choose_strategy` picks for the
     scene's mapping cameras, and why (Fisher only when a Gaussian model file is given); other
     strategies come back as they are, with an empty reason."""
-    from dataclasses import replace
-
-    from ..views.sampling import choose_strategy
+    from ..views.sampling import resolve_strategy
 
     if settings.strategy != "auto":
         return settings, ""
     anchors = scene_capture(scene).views
     if not anchors:
         raise InputError("scene", "has no mapping cameras to sample novel views around")
-    with_model = bool(model_path) and Path(model_path).is_file()
-    strategy, why = choose_strategy(anchors, settings.gap_factor, settings.rotation_weight, with_model)
-    return replace(settings, strategy=strategy), why
+    return resolve_strategy(settings, anchors, bool(model_path) and Path(model_path).is_file())
 
 
 # ---------------------------------------------------------------- Fisher in a background job

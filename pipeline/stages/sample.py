@@ -52,20 +52,17 @@ def novel_anchors(capture: Capture, cfg: dict) -> list[View]:
 
 
 def job(ctx: StageContext) -> dict:
-    from dataclasses import replace
-
     from ..gaussians.model import read_ply
-    from ..views.sampling import choose_strategy, sample_novel_views
+    from ..views.sampling import resolve_strategy, sample_novel_views
 
     ws, reporter = ctx.ws, ctx.reporter
     capture = load_capture(ws)
     model = read_ply(ws.gaussians_ply) if ws.gaussians_ply.is_file() else None
     reporter.progress(0, 1)
-    settings, anchors, why = sampling_settings(ctx.config), novel_anchors(capture, ctx.config), ""
-    if settings.strategy == "auto":
-        strategy, why = choose_strategy(anchors, settings.gap_factor, settings.rotation_weight, model is not None)
-        settings = replace(settings, strategy=strategy)
-        reporter.log(f"novel.strategy = auto: {strategy} ({why})")
+    anchors = novel_anchors(capture, ctx.config)
+    settings, why = resolve_strategy(sampling_settings(ctx.config), anchors, model is not None)
+    if why:
+        reporter.log(f"novel.strategy = auto: {settings.strategy} ({why})")
     views = sample_novel_views(capture, settings, anchors=anchors, model=model, progress=False)
     novel = Capture(views=views, source=str(ws.novel_dir / "views.json"))
     write_capture_json(ws.novel_dir / "views.json", novel)

@@ -347,14 +347,19 @@ def sample_poses(anchors: list[View], count: int, constraints: ViewConstraints, 
 
 # ---------------------------------------------------------------- gap sampling
 
+def _path_steps(anchors: list[View], rotation_weight: float) -> np.ndarray:
+    """Pose distances of the consecutive steps ``i -> i + 1`` of the anchors' path (capture order)."""
+    C, Q = _centres_quats(anchors)
+    return _pose_distance(np.linalg.norm(np.diff(C, axis=0), axis=1), np.sum(Q[:-1] * Q[1:], axis=1),
+                          rotation_weight)
+
+
 def path_gaps(anchors: list[View], gap_factor: float, rotation_weight: float) -> tuple[np.ndarray, np.ndarray]:
     """The gaps of the anchors' path: ``(i, length)`` arrays, one entry per step ``i -> i + 1``
     (capture order) whose pose distance exceeds ``gap_factor`` times the median step."""
     if len(anchors) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
-    C, Q = _centres_quats(anchors)
-    step = _pose_distance(np.linalg.norm(np.diff(C, axis=0), axis=1), np.sum(Q[:-1] * Q[1:], axis=1),
-                          rotation_weight)  # the consecutive steps
+    step = _path_steps(anchors, rotation_weight)
     median = float(np.median(step))
     idx = np.flatnonzero(step > gap_factor * median) if median > 0 else np.flatnonzero(step > 0)
     return idx, step[idx]
@@ -366,9 +371,7 @@ def choose_strategy(anchors: list[View], gap_factor: float, rotation_weight: flo
     Gaussian model (``with_model`` false) Fisher cannot run, and a sparse set is judged as a path."""
     if len(anchors) < AUTO_SPARSE_ANCHORS and with_model:
         return "fisher", f"{len(anchors)} anchors, a sparse set (under {AUTO_SPARSE_ANCHORS})"
-    C, Q = _centres_quats(anchors)
-    total = float(_pose_distance(np.linalg.norm(np.diff(C, axis=0), axis=1), np.sum(Q[:-1] * Q[1:], axis=1),
-                                 rotation_weight).sum())
+    total = float(_path_steps(anchors, rotation_weight).sum()) if len(anchors) > 1 else 0.0
     idx, length = path_gaps(anchors, gap_factor, rotation_weight)
     share = float(length.sum()) / total if total > 0 else 0.0
     if share >= AUTO_GAP_SHARE:
@@ -376,6 +379,16 @@ def choose_strategy(anchors: list[View], gap_factor: float, rotation_weight: flo
                         f"length (at least {100 * AUTO_GAP_SHARE:.0f} %)")
     return "neighbourhood", (f"{len(anchors)} anchors on a path without gaps to fill ({100 * share:.0f} % of its "
                              f"length in gaps, under {100 * AUTO_GAP_SHARE:.0f} %)")
+
+
+def resolve_strategy(settings: SamplingSettings, anchors: list[View],
+                     with_model: bool) -> tuple[SamplingSettings, str]:
+    """``settings`` with ``"auto"`` replaced by :func:`choose_strategy`'s pick, and why (empty for
+    any other strategy, which comes back as it is)."""
+    if settings.strategy != "auto":
+        return settings, ""
+    strategy, why = choose_strategy(anchors, settings.gap_factor, settings.rotation_weight, with_model)
+    return replace(settings, strategy=strategy), why
 
 
 def sample_gap_poses(anchors: list[View], count: int, constraints: ViewConstraints, rng: np.random.Generator, *,
@@ -436,9 +449,7 @@ def sample_novel_views(capture: Capture, settings: SamplingSettings, *, anchors:
     anchors = list(anchors)
     if not anchors:
         raise InputError(source, "has no mapping cameras to sample novel views around")
-    if settings.strategy == "auto":
-        settings = replace(settings, strategy=choose_strategy(anchors, settings.gap_factor, settings.rotation_weight,
-                                                              with_model=model is not None)[0])
+    settings = resolve_strategy(settings, anchors, model is not None)[0]
     if settings.strategy == "fisher" and model is None:
         raise InputError(source, "Fisher sampling needs a Gaussian model: train or load one first")
     wanted = settings.count - len(keep)
