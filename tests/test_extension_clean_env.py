@@ -1,11 +1,12 @@
 """The extension in a Blender with nothing installed by hand: a virtual environment holding only
 the bpy module (and what bpy itself pulls in: numpy, requests, ...) installs the built zip for this
 platform, enables it, imports a real COLMAP model with the pycolmap wheel the zip brought, samples
-novel cameras, refuses to export them into a folder relative to a never-saved .blend file (and
-exports them where it is told), opens a workspace and shows a novel camera's EXR in the compositor,
-whose view follows the View menu. Blender 5.2 LTS (Python 3.13): ``.venv-bpy52``, made by
-scripts/setup_env.sh (missing: the test fails and says so); Blender 5.0: a fresh venv with bpy 5.0.1.
-No package of the job environment (torch, OpenCV, OpenEXR, Pillow, ...) is importable there."""
+novel cameras (with Strategy Auto too), refuses to export them into a folder relative to a
+never-saved .blend file (and exports them where it is told), opens a workspace and shows a novel
+camera's EXR in the compositor, whose view follows the View menu. Blender 5.2 LTS (Python 3.13):
+``.venv-bpy52``, made by scripts/setup_env.sh (missing: the test fails and says so); Blender 5.0: a
+fresh venv with bpy 5.0.1. No package of the job environment (torch, OpenCV, OpenEXR, Pillow, ...)
+is importable there."""
 from __future__ import annotations
 
 import json
@@ -57,6 +58,10 @@ if res["enabled"]:
     res["pycolmap_file"] = pycolmap.__file__
     res["sample"] = sorted(bpy.ops.poi.novel_sample())
     res["novel"] = sum(1 for o in scene.objects if o.get("poi_role") == "novel")
+    # Strategy Auto without a Gaussian model: a strategy that needs none, named in the report
+    scene.poi_novel_views.strategy, scene.poi_novel_views.model_path = "auto", ""
+    res["auto_sample"] = sorted(bpy.ops.poi.novel_sample())
+    res["auto_novel"] = sum(1 for o in scene.objects if o.get("poi_role") == "novel")
     # Export COLMAP in a file never saved: "//novel_colmap" has no place, the export is refused
     res["saved"] = bool(bpy.data.filepath)
     res["export_dir"] = scene.poi_novel_views.export_dir
@@ -143,6 +148,9 @@ def test_clean_bpy_installs_zip_imports_colmap_exports_and_opens_the_compositor(
     assert Path(r["image_dir"]) == (maupertuis / "images").resolve() or Path(r["image_dir"]).is_dir(), r
     assert str(tmp_path / "user") in r["pycolmap_file"], r["pycolmap_file"]  # the zip's wheel, not a venv's
     assert r["sample"] == ["FINISHED"] and r["novel"] > 0, r
+    assert r["auto_sample"] == ["FINISHED"] and r["auto_novel"] > 0, r
+    picked = [ln for ln in (proc.stdout + proc.stderr).splitlines() if "Auto: " in ln]
+    assert picked and any(s in picked[0] for s in ("Auto: gaps (", "Auto: neighbourhood (")), picked
     # the unsaved file: both exports refused with a message that says why and what to do
     assert not r["saved"] and r["export_dir"] == "//novel_colmap", r
     for key, folder in (("export_unsaved", "//novel_colmap"), ("file_export_unsaved", "//colmap")):
