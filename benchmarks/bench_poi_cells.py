@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline.scr.head import load_head  # noqa: E402
-from pipeline.scr.loss import reprojection  # noqa: E402
+from pipeline.scr.loss import MAX_REPROJECTION, reprojection  # noqa: E402
 
 PERCENTILES = (25, 50, 75, 90)
 
@@ -39,7 +39,8 @@ def _one(folder: Path, prefix: str) -> Path:
 
 
 def judge_errors(head, buffer: dict, chunk: int = 65536) -> np.ndarray:
-    """The judge's reprojection error (px) of every buffer entry; inf where ACE's validity fails."""
+    """The judge's reprojection error (px) of every buffer entry; an invalid prediction (behind the
+    camera, too near or far) counts as ``MAX_REPROJECTION``, the loss's own limit."""
     out = []
     with torch.no_grad():
         for s in range(0, len(buffer["features"]), chunk):
@@ -48,7 +49,7 @@ def judge_errors(head, buffer: dict, chunk: int = 65536) -> np.ndarray:
             coords = head(buffer["features"][sl].float())
             _, err, valid = reprojection(coords, buffer["pixels"][sl], buffer["frame_K"][fr],
                                          buffer["frame_R"][fr], buffer["frame_t"][fr])
-            out.append(torch.where(valid, err, torch.full_like(err, float("inf"))).numpy())
+            out.append(torch.where(valid, err, torch.full_like(err, MAX_REPROJECTION)).numpy())
     return np.concatenate(out)
 
 
@@ -135,7 +136,7 @@ def draw(path, buffer: dict, errors: np.ndarray, runs: dict, harmful: float, exr
     view = buffer["frame_view"].numpy()[buffer["frame"].numpy()]
     cells = buffer["cell"].numpy()
     counts = np.bincount(view[novel], minlength=len(buffer["view_names"]))
-    views = sorted(np.argsort(counts)[::-1][:n_views])
+    views = sorted(v for v in np.argsort(counts)[::-1][:n_views] if counts[v])
     cols = 2 + len(runs)
     fig = Figure(figsize=(3.2 * cols, 2.5 * len(views)))
     for r, v in enumerate(views):
@@ -143,7 +144,7 @@ def draw(path, buffer: dict, errors: np.ndarray, runs: dict, harmful: float, exr
         sel = novel & (view == v)
         rr, cc = cells[sel, 0], cells[sel, 1]
         err = np.full((h, w), np.nan)
-        err[rr, cc] = np.minimum(errors[sel], 1000.0)
+        err[rr, cc] = errors[sel]
         name = buffer["view_names"][v]
         ax = fig.add_subplot(len(views), cols, r * cols + 1)
         exr = Path(exr_dir) / f"{name}.exr" if exr_dir else None
