@@ -29,7 +29,7 @@ from pipeline.runner.ablation import paired_differences, summarise  # noqa: E402
 def _scr_pose_figures(run: dict) -> dict:
     """The run with the SCR poses' figures as its ``eval`` (the refined ones under ``eval_refined``)."""
     e = run["eval"]
-    if "median_translation_cm_before" not in e:
+    if "median_translation_cm_before" not in e or "eval_refined" in run:  # no refinement, or a combined file's run
         return run
     before = {k[: -len("_before")]: v for k, v in e.items() if k.endswith("_before")}
     return {**run, "eval": {**e, **before}, "eval_refined": e}
@@ -45,7 +45,8 @@ def combine(parts, reference: str = "poi", before: bool = False) -> dict:
                 name = name.replace(run["mode"], mode, 1)
                 if name in runs:
                     raise SystemExit(f"{path}: run {name} is in two of the files")
-                run = {**run, "mode": mode, "from": str(path)}
+                # a combined file's run keeps where it came from before
+                run = {**run, "mode": mode, "from": f"{path} ({run['from']})" if "from" in run else str(path)}
                 runs[name] = _scr_pose_figures(run) if before else run
     return {"runs": dict(sorted(runs.items())), "table": summarise(runs),
             "paired": paired_differences(runs, reference), "figures": "SCR poses" if before else "final poses"}

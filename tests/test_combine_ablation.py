@@ -54,3 +54,14 @@ def test_renames_a_variant_and_compares_the_scr_poses_before_refinement(tmp_path
     assert data["runs"]["poi_s0"]["eval_refined"]["median_translation_cm"] == 0.5
     assert data["table"]["poi_majority"]["t_cm_mean"] == pytest.approx(3.25)
     assert data["paired"]["poi"]["differences_cm"] == pytest.approx([-1.0, 0.5])
+    # the combined file, combined again with the SCR poses: its runs keep their refined figures and
+    # where they came from
+    again = tmp_path / "again.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "combine_ablation.py"), str(again),
+                           f"{out}:poi_majority", f"{a}:poi", "--reference", "poi_majority", "--before"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    twice = json.loads(again.read_text())["runs"]
+    assert twice["poi_majority_s0"]["eval_refined"]["median_translation_cm"] == 0.5
+    assert twice["poi_majority_s0"]["eval"]["median_translation_cm"] == 2.0
+    assert twice["poi_majority_s0"]["from"] == f"{out} ({b})"
