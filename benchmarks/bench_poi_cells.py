@@ -25,6 +25,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.core.errors import InputError  # noqa: E402
 from pipeline.scr.head import load_head  # noqa: E402
 from pipeline.scr.loss import MAX_REPROJECTION, reprojection  # noqa: E402
 
@@ -67,13 +68,18 @@ def main(argv=None) -> int:
                     help="a finished run's scr folder (buffer-*.pt, checkpoint-*.pt); repeatable")
     ap.add_argument("--harmful", type=float, default=38.0, help="judge error (px) counted as harmful")
     ap.add_argument("--json", default=None, help="also write the figures to this file")
-    ap.add_argument("--figure", default=None, help="also draw the cells of a few novel views into this PNG")
+    ap.add_argument("--figure", default=None, help="also draw the cells of a few novel views into this image (.jpg keeps it small)")
     ap.add_argument("--exr-dir", default=None, help="the novel views' EXRs (the figure's pictures)")
     a = ap.parse_args(argv)
-    head = load_head(a.judge)
+    try:
+        head = load_head(a.judge)
+    except InputError as exc:
+        sys.exit(f"--judge: {exc}")
     runs, buffer, errors = {}, None, None
     for spec in a.run:
         label, _, folder = spec.partition("=")
+        if not label or not folder or not Path(folder).is_dir():
+            sys.exit(f"--run {spec}: expected LABEL=SCR_FOLDER with an existing folder")
         folder = Path(folder)
         buf = torch.load(_one(folder, "buffer"), map_location="cpu", weights_only=True)
         if buffer is None:
