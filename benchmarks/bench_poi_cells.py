@@ -15,7 +15,6 @@ Figures only, never assertions::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.core.atomic import write_json_atomic  # noqa: E402
 from pipeline.core.errors import InputError  # noqa: E402
 from pipeline.scr.head import load_head  # noqa: E402
 from pipeline.scr.loss import MAX_REPROJECTION, reprojection  # noqa: E402
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
         if "rejected" in r:
             print(line(f"{label}: rejected", r["rejected"], f"{100 - 100 * r['kept_share']:.1f} %"))
     if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=1) + "\n")
+        write_json_atomic(a.json, rows, indent=1, sort_keys=False)
     if a.figure:
         draw(a.figure, buffer, errors, runs, a.harmful, a.exr_dir)
     return 0
